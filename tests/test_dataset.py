@@ -167,6 +167,21 @@ def test_augmentation_is_reproducible(toy_root):
     assert torch.equal(runs[0], runs[1])
 
 
+def test_point_shuffle_is_per_frame_and_keeps_the_cloud(toy_root):
+    """Train-time shuffle: a permutation of the plain cloud, fixed by (seed, epoch, frame) alone
+    - so the voxelizer's first-k of it is a random subset that no batching or rank split changes."""
+    plain = KittiDataset(toy_root, "train", CLASS_NAMES, RANGE)
+    shuf = KittiDataset(toy_root, "train", CLASS_NAMES, RANGE, seed=5, shuffle_points=True)
+    p, a = plain[0].points, shuf[0].points
+    assert not torch.equal(p, a)
+    key = lambda t: t[torch.argsort(t[:, 0] * 1e6 + t[:, 1] * 1e3 + t[:, 2])]
+    assert torch.equal(key(p), key(a))                       # same points, another order
+    assert torch.equal(shuf[0].points, a)                    # the frame alone fixes the order
+    assert torch.equal(collate([shuf[1], shuf[0]]).points[1], a)        # whatever the batch
+    shuf.set_epoch(1)
+    assert not torch.equal(shuf[0].points, a)                # a fresh draw every epoch
+
+
 # ----------------------------------------------------------------------------- GT sampling
 
 def test_gt_database_contents(toy_root):
@@ -289,6 +304,7 @@ def test_build_dataset_from_hydra_config_generates_synth(tmp_path):
     assert s.points.shape[1] == 4 and len(s.points) > 1000 and s.boxes.shape[1] == 7
     val = build_dataset(cfg.dataset)
     assert val.split == "val" and val.augment is None and val.gt_sampling is None
+    assert ds.shuffle_points and not val.shuffle_points
 
 
 def test_collision_rules_of_the_sampler(toy_root):

@@ -2,25 +2,26 @@
 one process holding all of it (same seed, sync BN, gradient clipping on), through the loop's own
 ``bench.train.train``; and the sampler split that makes this possible.
 
-One deviation, on purpose: the voxelizer's train-time subsampling of crowded pillars draws one
-``torch.randperm`` over the *concatenated* batch (models/encoders/voxelize.py), so which points
-survive in a pillar of >32 points depends on the batch composition and cannot match between one
-process (2 frames) and two (1 frame each). The test keeps the voxelizer in its deterministic
-(eval-time) mode in both runs; everything else (augmentation, GT sampling, order, BN, DDP's
-gradient averaging, clipping, AdamW, one-cycle) is the real training path.
+Both runs are in float64. In float32 the two runs sum the same terms in different orders (BN
+statistics over one frame per rank, then all-reduced; DDP's averaged gradient buckets), and this
+network at initialisation amplifies that rounding: its backbone and PFN gradients differ by
+1-5 % between the two summation orders, while the same comparison in float64 agrees to ~1e-12
+(what this test now checks, at tolerances float32 could not meet). Float64 therefore
+tests what the test is for - that the distributed algorithm (sampler split, per-frame
+augmentation and point shuffle, synchronised BN forward and backward, DDP's gradient averaging,
+clipping, AdamW, one-cycle) is the single-process one - without float32 noise hiding a real bug.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import socket
-import types
 from pathlib import Path
 
 import pytest
 import torch
 import torch.multiprocessing as mp
 from hydra import compose, initialize_config_dir
-from torch import nn
 
 REPO = Path(__file__).resolve().parents[1]
 OVERRIDES = ["train=smoke", "dataset=synth_tiny", "model=pointpillars_cpu", "dist.sync_bn=true",
@@ -33,25 +34,46 @@ def _cfg(data_dir: Path, overrides: list[str] | None = None):
         return compose("train", overrides=[*(OVERRIDES if overrides is None else overrides), f"data_dir={data_dir}"])
 
 
-def _freeze_voxel_sampling(model: nn.Module) -> None:
-    """Keep the voxelizer in eval mode (first points of a crowded pillar, no RNG): see the module doc."""
-    model.voxelizer.train = types.MethodType(lambda self, mode=True: nn.Module.train(self, False), model.voxelizer)
+class _Float64:
+    """The training dataset with float64 points and boxes (see the module doc)."""
+
+    def __init__(self, ds) -> None:
+        self.ds = ds
+
+    def __getattr__(self, name: str):
+        return getattr(self.ds, name)
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i: int):
+        s = self.ds[i]
+        return dataclasses.replace(s, points=s.points.double(), boxes=s.boxes.double())
 
 
 def _train(cfg, ckpt_dir: Path, ctx=None) -> dict[str, torch.Tensor]:
+    """Train in float64, restoring torch's default dtype after (the reference run is in-process)."""
+    default = torch.get_default_dtype()
+    try:
+        return _train64(cfg, ckpt_dir, ctx)
+    finally:
+        torch.set_default_dtype(default)
+
+
+def _train64(cfg, ckpt_dir: Path, ctx=None) -> dict[str, torch.Tensor]:
     from bench import distributed as D
     from bench.loop import engine, seeding
     from bench.loop.signals import StopRequest
     from bench.train import train
 
     torch.set_num_threads(1)
+    torch.set_default_dtype(torch.float64)
     seeding.seed_everything(int(cfg.seed))
-    ds = engine.build_dataset(cfg.dataset, cfg.dataset.train_split, cfg.model.point_cloud_range, train=True,
-                              seed=int(cfg.seed))
-    model = engine.build_detector(cfg.model)
+    ds = _Float64(engine.build_dataset(cfg.dataset, cfg.dataset.train_split, cfg.model.point_cloud_range,
+                                       train=True, seed=int(cfg.seed)))
+    model = engine.build_detector(cfg.model).double()
     if ctx is not None and ctx.distributed:
         model = D.sync_batchnorm(model, "cpu")
-    _freeze_voxel_sampling(model)
     stop = StopRequest()
     block = train(cfg, model, ds, "cpu", ckpt_dir, "key", D.AgreedStop(stop, ctx) if ctx else stop, ctx)
     state = D.revert_sync_batchnorm(model).state_dict()
@@ -120,7 +142,7 @@ def test_two_gloo_processes_agree_with_one_on_loss_head_gradient_and_files(runs,
     assert one["model"].keys() == two["model"].keys()
     assert two["world_size"] == 2 and len(two["rng_ranks"]) == 2
     # Step 1: the global batch's loss (averaged over ranks) equals the single-process loss...
-    assert got[0]["history"][0] == pytest.approx(ref["history"][0], rel=1e-5)
+    assert got[0]["history"][0] == pytest.approx(ref["history"][0], rel=1e-10)
     assert got[1]["history"] == got[0]["history"]
     # ...and so does the (clipped, rank-averaged) gradient of the head, which AdamW's first
     # moment holds as (1 - beta1) * g: a check of DDP's averaging and of its scale.
@@ -129,22 +151,24 @@ def test_two_gloo_processes_agree_with_one_on_loss_head_gradient_and_files(runs,
     head = [n for n in names if n.startswith("head.")]
     assert head and all(m1[n].abs().max() > 0 for n in head)
     for n in head:
-        assert torch.allclose(m2[n], m1[n], rtol=1e-3, atol=1e-3 * float(m1[n].abs().max())), \
+        assert torch.allclose(m2[n], m1[n], rtol=1e-8, atol=1e-8 * float(m1[n].abs().max())), \
             (n, float((m2[n] - m1[n]).abs().max()), float(m1[n].abs().max()))
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 7): gradients below the head (backbone, PFN) differ by "
-                   "~1-5 % between 1 and 2 ranks although forward, loss and head gradient agree to float "
-                   "precision; cause not found yet (CpuSyncBatchNorm + DDP on a small conv net agrees to 1e-7)")
 def test_two_gloo_processes_train_the_same_weights_as_one(runs, data_dir: Path) -> None:
     ref, got, tmp = runs
     names = _param_names(_cfg(data_dir))
     m1, m2 = (_first_moments(d / "epoch_001.pt", names) for d in (tmp / "one", tmp / "two"))
+    # Every gradient (as AdamW's first moment after step 1), then every trained weight and BN
+    # statistic after both steps; float32 misses the first by 1-5 % (see the module doc).
+    assert all(m1[n].dtype == torch.float64 for n in names)
     for n in names:
-        assert torch.allclose(m2[n], m1[n], rtol=1e-3, atol=1e-3 * float(m1[n].abs().max())), n
+        assert torch.allclose(m2[n], m1[n], rtol=1e-8, atol=1e-8 * float(m1[n].abs().max())), \
+            (n, float((m2[n] - m1[n]).abs().max()), float(m1[n].abs().max()))
     for name, w in ref["state"].items():
         v = got[0]["state"][name]
-        assert torch.equal(v, w) if not w.is_floating_point() else torch.allclose(v, w, rtol=1e-4, atol=1e-5), name
+        assert torch.equal(v, w) if not w.is_floating_point() else torch.allclose(v, w, rtol=1e-9, atol=1e-10), \
+            (name, float((v - w).abs().max()))
 
 
 def test_training_changed_the_weights(data_dir: Path, tmp_path: Path) -> None:
@@ -155,5 +179,5 @@ def test_training_changed_the_weights(data_dir: Path, tmp_path: Path) -> None:
     seeding.seed_everything(int(cfg.seed))
     fresh = engine.build_detector(cfg.model).state_dict()
     trained = _train(cfg, tmp_path)["state"]
-    changed = [k for k, v in fresh.items() if v.is_floating_point() and not torch.allclose(v, trained[k])]
+    changed = [k for k, v in fresh.items() if v.is_floating_point() and not torch.allclose(v.double(), trained[k])]
     assert len(changed) > 10

@@ -107,22 +107,28 @@ def test_batch_equals_frames_one_by_one():
     assert vz.capped_frames == 4       # frames 0 and 2 exceed 40 voxels, in the batch and alone
 
 
-def test_train_mode_samples_points_at_random():
-    # 50 points in one pillar, cap 8: eval keeps the first 8; train keeps a random 8 of the 50.
+def test_train_mode_keeps_the_first_points_too():
+    # 50 points in one pillar, cap 8: both modes keep the first 8 in input order (train-time
+    # randomness is the training dataset's point shuffle; see test_dataset), so a shuffled
+    # cloud keeps a random 8 of the 50.
     pts = torch.zeros(50, 4)
     pts[:, 0] = 0.05 + 0.001 * torch.arange(50)
     pts[:, 3] = torch.arange(50).float()
     vz = Voxelizer([0.0, 0.0, -1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 2.0], 8, (4, 4))
-    ev = vz.eval()([pts])
-    assert ev.features[0, :, 3].tolist() == list(range(8))
-    vz.train()
-    torch.manual_seed(0)
-    draws = [vz([pts]).features[0, :, 3] for _ in range(5)]
-    for d in draws:
-        assert d.unique().numel() == 8 and int(d.max()) < 50
-    assert any(sorted(d.tolist()) != list(range(8)) for d in draws)
+    assert vz.eval()([pts]).features[0, :, 3].tolist() == list(range(8))
+    assert vz.train()([pts]).features[0, :, 3].tolist() == list(range(8))
+    g = torch.Generator().manual_seed(0)
+    draws = [vz([pts[torch.randperm(50, generator=g)]]).features[0, :, 3] for _ in range(5)]
+    assert all(d.unique().numel() == 8 for d in draws)
     assert len({tuple(sorted(d.tolist())) for d in draws}) > 1
-    assert int(vz([pts]).num_points[0]) == 8
+
+
+def test_features_keep_the_cloud_dtype():
+    pts = torch.rand(100, 4, dtype=torch.float64) * 4
+    vz = Voxelizer([0.0, 0.0, 0.0, 4.0, 4.0, 4.0], [1.0, 1.0, 4.0], 3, 100)
+    v64, v32 = vz([pts]), vz([pts.float()])
+    assert v64.features.dtype == torch.float64 and v32.features.dtype == torch.float32
+    assert torch.equal(v64.coords, v32.coords) and torch.allclose(v64.features.float(), v32.features)
 
 
 def test_train_mode_keeps_voxel_order_and_coords():

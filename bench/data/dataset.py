@@ -3,7 +3,13 @@
 ``KittiDataset(root, split, ...)[i]`` is a :class:`bench.data.types.Sample`: the frame's points
 (N, 4) float32 and its boxes of the evaluated classes (M, 7) in the LiDAR frame, labels indexing
 ``class_names`` and devkit difficulties, after (when training) GT sampling and global
-flip / rotation / scaling, then cropped to ``point_cloud_range``.
+flip / rotation / scaling and (``shuffle_points``) a random permutation of the points, then
+cropped to ``point_cloud_range``.
+
+Why shuffle here: the voxelizer keeps the *first* points of a crowded pillar (as spconv's
+``PointToVoxel``), so a per-frame shuffle makes that a uniform random subset at train time - as
+OpenPCDet's ``shuffle_points`` does. Drawn from the sample's own generator, it depends on
+(seed, epoch, frame) alone, never on how frames are batched or split over DDP ranks.
 
 Cropping: points are kept when ``min <= p < max`` on x, y and z (half-open, so a voxelizer never
 sees a point on the far edge); boxes are kept when their BEV centre lies in the x-y range.
@@ -58,6 +64,7 @@ class KittiDataset(Dataset):
         fov_only: keep only points that project into the frame's image (OpenPCDet's KITTI
             ``FOV_POINTS_ONLY``: labels exist only in the camera's view, so points outside it
             would teach unlabelled objects as background). Applied before augmentation.
+        shuffle_points: permute each sample's points at random (training; see the module doc).
     """
 
     def __init__(self, root: str | os.PathLike, split: str, class_names: Sequence[str] = CLASS_NAMES,
@@ -65,7 +72,7 @@ class KittiDataset(Dataset):
                  velodyne_dir: str = "velodyne", augment: GlobalAugment | Mapping[str, Any] | None = None,
                  gt_sampling: GTSampler | Callable[..., GTSampler] | Mapping[str, Any] | None = None,
                  num_features: int = kitti.POINT_FEATURES, seed: int | None = None,
-                 fov_only: bool = False) -> None:
+                 fov_only: bool = False, shuffle_points: bool = False) -> None:
         self.root = Path(root)
         self.split = split
         self.class_names = list(class_names)
@@ -79,6 +86,7 @@ class KittiDataset(Dataset):
         self.frame_ids = self._checked_frame_ids()
         self.augment = GlobalAugment(**augment) if isinstance(augment, Mapping) else augment
         self.gt_sampling = self._make_sampler(gt_sampling)
+        self.shuffle_points = bool(shuffle_points)
         self.seed = seed
         self.epoch = 0
         n = len(self.frame_ids)
@@ -175,15 +183,15 @@ class KittiDataset(Dataset):
         objs = self.ground_truth(i)
         boxes, labels = kitti.kitti_to_lidar(objs, calib, self.class_names)
         difficulty = torch.from_numpy(kitti.difficulty_levels(objs)[np.isin(objs.name, self.class_names)])
-        if self.augment is not None or self.gt_sampling is not None:
+        if self.augment is not None or self.gt_sampling is not None or self.shuffle_points:
             points, boxes, labels, difficulty = self._augment(i, objs, calib, points, boxes, labels, difficulty)
         points, (boxes, labels, difficulty) = self.crop(points, boxes, labels, difficulty)
         return Sample(self.frame_ids[i], points.contiguous(), boxes.float().contiguous(), labels, difficulty)
 
     def _augment(self, i: int, objs: KittiObjects, calib: Calib, points: Tensor, boxes: Tensor, labels: Tensor,
                  difficulty: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """GT sampling (against every 3D box of the frame and its DontCare regions), then the
-        global transforms; one generator per sample drives both."""
+        """GT sampling (against every 3D box of the frame and its DontCare regions), the global
+        transforms, then the point shuffle; one generator per sample drives all three."""
         rng = self.rng(i)
         if self.gt_sampling is not None and self.has_labels:
             real = objs.name != "DontCare"
@@ -193,6 +201,8 @@ class KittiDataset(Dataset):
             points, boxes, labels, difficulty = pasted.points, pasted.boxes, pasted.labels, pasted.difficulty
         if self.augment is not None:
             points, boxes = self.augment(points, boxes, rng)
+        if self.shuffle_points:
+            points = points[torch.from_numpy(rng.permutation(len(points)))]
         return points, boxes, labels, difficulty
 
     def crop(self, points: Tensor, boxes: Tensor, *per_box: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
@@ -228,7 +238,7 @@ def build_dataset(dataset_cfg: Any, split: str | None = None, training: bool = F
         dataset_cfg: the ``dataset`` node (see configs/dataset/*.yaml).
         split: the split to read; default ``train_split`` when training, else ``val_split``.
         training: apply ``dataset.augment`` and ``dataset.gt_sampling`` (Hydra ``_target_``
-            nodes; null disables either).
+            nodes; null disables either) and ``dataset.shuffle_points`` (default true).
     """
     from hydra.utils import instantiate
 
@@ -245,4 +255,5 @@ def build_dataset(dataset_cfg: Any, split: str | None = None, training: bool = F
     return KittiDataset(root, split, list(dataset_cfg.class_names), list(dataset_cfg.point_cloud_range),
                         velodyne_dir=dataset_cfg.get("velodyne_dir", "velodyne"), augment=augment,
                         gt_sampling=gt_sampling, num_features=dataset_cfg.get("num_features", kitti.POINT_FEATURES),
-                        seed=seed, fov_only=dataset_cfg.get("fov_only", False))
+                        seed=seed, fov_only=dataset_cfg.get("fov_only", False),
+                        shuffle_points=training and bool(dataset_cfg.get("shuffle_points", True)))

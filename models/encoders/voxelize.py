@@ -8,9 +8,14 @@ Semantics follow spconv's ``PointToVoxel`` (what OpenPCDet and mmdetection3d use
 * a voxel keeps at most ``max_points_per_voxel`` points, the first ones in input order, the
   rest are dropped; at most ``max_voxels`` voxels are kept per frame, the first-seen ones.
 
-At train time (``self.training``) a voxel that holds more points than the cap keeps a random
-subset of them instead of the first ones; voxel numbering stays first-seen, so only which
-points survive in crowded voxels changes.
+The selection is the same in train and eval mode (only the voxel cap differs, ``max_voxels``
+is (train, test)). Train-time *random* sampling of crowded voxels comes from the training
+dataset, which shuffles each frame's points with the frame's own generator
+(``KittiDataset(shuffle_points=True)``, OpenPCDet's ``shuffle_points``): first-k of a random
+order is a uniform random k-subset, and it depends on the frame alone - not on the batch it is
+in or on the DDP rank that holds it, which a ``randperm`` over the concatenated batch would.
+
+Features keep the clouds' floating dtype (float64 clouds give float64 voxels).
 """
 from __future__ import annotations
 
@@ -83,7 +88,9 @@ class Voxelizer(nn.Module):
         nz, ny, nx = self.grid_shape
         cells = nz * ny * nx
 
-        pts = points[0].float() if batch_size == 1 else torch.cat([p.float() for p in points], dim=0)
+        pts = points[0] if batch_size == 1 else torch.cat(list(points), dim=0)
+        if not pts.is_floating_point():
+            pts = pts.float()
         n_pts = len(pts)
         if n_pts == 0:
             return self._empty(pts, batch_size, num_feat)
@@ -103,12 +110,8 @@ class Voxelizer(nn.Module):
         sentinel = batch_size * cells
         lin = torch.where(inside, lin, sentinel)
 
-        # Sort points by cell; ties in input order (test) or in a random order (train).
-        if self.training:
-            shuffle = torch.randperm(n_pts, device=device)
-            perm = shuffle.index_select(0, torch.sort(lin.index_select(0, shuffle), stable=True).indices)
-        else:
-            perm = torch.sort(lin, stable=True).indices
+        # Sort points by cell; ties stay in input order (the first points of a voxel lead).
+        perm = torch.sort(lin, stable=True).indices
         lin_s = lin.index_select(0, perm)
         new_seg = torch.empty_like(lin_s, dtype=torch.bool)
         new_seg[0] = True
@@ -122,12 +125,9 @@ class Voxelizer(nn.Module):
         if num_seg == 0:
             return self._empty(pts, batch_size, num_feat)
 
-        # First-seen order: a voxel's key is the input position of its earliest point.
-        if self.training:
-            first = torch.full((len(seg_start),), n_pts, device=device, dtype=torch.long)
-            first = first.scatter_reduce_(0, seg_id, perm, reduce="amin")[:num_seg]
-        else:
-            first = perm.index_select(0, seg_start[:num_seg])                 # stable sort: earliest first
+        # First-seen order: a voxel's key is the input position of its earliest point, which the
+        # stable sort put at the segment's start.
+        first = perm.index_select(0, seg_start[:num_seg])
         vox_order = torch.argsort(first)                                      # segment ids, first-seen
         if batch_size == 1:
             self._count_caps(torch.tensor([num_seg]), cap_v)
