@@ -192,15 +192,27 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
             "skipped_frames": skipped}
 
 
-def _speed_runner(model: torch.nn.Module, fast_path: bool) -> torch.nn.Module:
+def _predictor(model: torch.nn.Module, precision: str) -> torch.nn.Module:
+    """What the val split is predicted with: the model itself in fp32, models.inference's fast
+    path under bf16 autocast for ``eval.precision=bf16`` (AP of the deployed low-precision form)."""
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"eval.precision={precision!r}: valid choices are fp32, bf16")
+    if precision == "fp32":
+        return model
+    from models.inference import InferenceDetector
+
+    return InferenceDetector(model, precision=precision)
+
+
+def _speed_runner(model: torch.nn.Module, fast_path: bool, precision: str = "fp32") -> torch.nn.Module:
     """The deployed form of ``model`` that speed is measured on: models.inference's fast path
-    (BN folded, channels-last, fp32) when asked and available, else the model itself."""
+    (BN folded, channels-last, ``precision``) when asked and available, else the model itself."""
     if not fast_path:
         return model
     try:
         from models.inference import InferenceDetector
 
-        return InferenceDetector(model, precision="fp32")
+        return InferenceDetector(model, precision=precision)
     except Exception as e:  # noqa: BLE001 - timing the plain model is still a valid measurement
         log.warning("inference fast path unavailable for %s (%s: %s); timing the plain model",
                     type(model).__name__, type(e).__name__, e)
@@ -222,11 +234,13 @@ def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, 
     from bench.loop.timing import measure_speed
 
     e = cfg.eval
+    precision = str(e.get("precision", "fp32"))
+    predictor = _predictor(model, precision)
     loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
                                 epoch=0, rank=ctx.rank, world_size=ctx.world_size,
                                 limit=e.max_frames if ctx.distributed else None)
     with PeakMemory(device) as mem:
-        frames = engine.predict_dataset(model, loader, device, progress=cfg.train.progress and ctx.is_main,
+        frames = engine.predict_dataset(predictor, loader, device, progress=cfg.train.progress and ctx.is_main,
                                         max_frames=None if ctx.distributed else e.max_frames, stop=stop)
     if ctx.distributed:  # each frame once (the shards' padding repeats some), in dataset order
         order = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
@@ -239,8 +253,9 @@ def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, 
                              fov_only=e.fov_only, bootstrap=e.bootstrap, seed=cfg.seed, relaxed=e.relaxed,
                              recall_ks=e.recall_ks, recall_ious=e.recall_ious)
     clouds = [val_ds[i].points.to(device) for i in range(min(e.speed.frames, len(val_ds)))]
-    speed = measure_speed(_speed_runner(model, e.speed.fast_path), clouds, device, warmup=e.speed.warmup,
-                          iterations=e.speed.iterations, params=sum(p.numel() for p in model.parameters()))
+    speed = measure_speed(_speed_runner(model, e.speed.fast_path, precision), clouds, device, warmup=e.speed.warmup,
+                          iterations=e.speed.iterations, precision=precision,
+                          params=sum(p.numel() for p in model.parameters()))
     artifacts = {"predictions": "predictions/", "recall_csv": "recall.csv", "recall_png": "recall.png", "bev": []}
     index = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
     for fid, pred, gt in frames[: e.bev_frames]:

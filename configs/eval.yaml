@@ -10,6 +10,12 @@ relaxed: false         # also BEV / 3D at 0.5 / 0.25 / 0.25 (under "relaxed" in 
 bootstrap: 200         # resamples for the 95% intervals; 0 switches them off
 seed: 0                # resampling seed
 show_intervals: true   # print the intervals under the table
+# Or evaluate a trained checkpoint on its run's val split (bench.eval.from_checkpoint):
+checkpoint: null       # RUN/checkpoints/epoch_NNN.pt of a bench.train run (its metrics.json gives the config)
+precision: fp32        # fp32 | bf16 (models.inference's bf16 fast path)
+out_dir: null          # default RUN/eval_<precision>/
+max_frames: null       # first N val frames only (null: the run's own eval.max_frames)
+device: cpu            # cpu | cuda | auto
 
 hydra:
   run:

@@ -25,6 +25,7 @@ dist:
   timeout_s: 300        # every collective fails after this long (a dead or hung rank stops the job)
 
 eval:
+  precision: fp32       # fp32 | bf16: predict (and time) the val split under bf16 autocast (models.inference)
   batch_size: 1
   num_workers: 0
   max_frames: null      # evaluate only the first N val frames (null = all)

@@ -125,3 +125,26 @@ def test_missing_dataset_names_the_path_and_how_to_generate(tmp_path: Path) -> N
     assert rec["status"] == "failed"
     assert str(tmp_path / "nowhere" / "kitti") in rec["error"]["message"]
     assert "python -m bench.synth" in rec["error"]["message"]
+
+
+def test_eval_of_a_checkpoint_reproduces_the_run_and_measures_bf16(multirun, tmp_path: Path) -> None:
+    """``python -m bench.eval checkpoint=...``: fp32 gives back the run's own AP exactly; bf16
+    predicts through the bf16 fast path and records its AP and speed beside it."""
+    cwd, results, _ = multirun
+    run_dir = results / "runs" / "pointpillars_cpu_synth_tiny_s0__train=smoke"
+    ckpt = sorted((run_dir / "checkpoints").glob("epoch_*.pt"))[-1]
+    for precision in ("fp32", "bf16"):
+        out = tmp_path / precision
+        proc = subprocess.run([sys.executable, "-m", "bench.eval", f"checkpoint='{ckpt}'", f"precision={precision}",
+                               f"out_dir={out}"], cwd=cwd, env=_env(), capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        rec = json.loads((out / "eval.json").read_text())
+        assert rec["precision"] == precision and rec["speed"]["precision"] == precision
+        assert rec["val_frames"] == _record(results, run_dir.name)["val_frames"]
+        assert len(list((out / "predictions").glob("*.txt"))) == rec["val_frames"], (sorted(p.name for p in (out / "predictions").iterdir()), rec["val_frames"], _record(results, run_dir.name)["val_frames"])
+        if precision == "fp32":
+            assert rec["ap"] == _record(results, run_dir.name)["ap"]
+        assert "Car AP" in proc.stdout or "Car" in proc.stdout
+    bad = subprocess.run([sys.executable, "-m", "bench.eval", f"checkpoint={tmp_path / 'nope.pt'}"], cwd=cwd,
+                         env=_env(), capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "nope.pt" in bad.stderr

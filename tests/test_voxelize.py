@@ -159,3 +159,12 @@ def test_bad_input_is_named():
         grid_shape_of([0, 0, 0, 0, 1, 1], [0.1, 0.1, 0.1])
     with pytest.raises(ValueError, match="max_voxels"):
         Voxelizer(PP_RANGE, PILLAR, 32, (1, 2, 3))
+
+
+@pytest.mark.parametrize("bound", [2, 300, 70_000, 5_000_000_000])
+def test_stable_argsort_equals_torch_stable_sort(bound):
+    from models.encoders.voxelize import stable_argsort
+    g = torch.Generator().manual_seed(bound % 1000)
+    keys = torch.randint(0, bound, (5000,), generator=g)
+    keys[::7] = keys[0]                                       # many ties: their order must be kept
+    assert torch.equal(stable_argsort(keys, bound), torch.sort(keys, stable=True).indices)
