@@ -24,9 +24,10 @@ checkpoints:
   centerpoint_cpu: null
 train:
   preset: cpu             # the loop's train=<preset> (configs/train/)
-  # More overrides for `python -m bench.train`. The loop's cpu schedule at half its epochs keeps
-  # the study CPU-sized (225 train frames x 4 epochs a model); [] gives the full cpu schedule.
-  overrides: ["train.epochs=4"]
+  # More overrides for `python -m bench.train`: 225 train frames x 10 epochs = 560 steps of
+  # batch 4 a model (~10 min on the 2-core machine). At 4 epochs neither detector scored the
+  # leader above 0.17, so nothing locked at tau = 0.5; [] gives the loop's 5-epoch cpu schedule.
+  overrides: ["train.epochs=10"]
   retrain: false          # true: train again even when a completed run exists
 
 sequences:

@@ -90,4 +90,4 @@ def test_training_run_name_follows_the_loops_naming():
     from bench.pose_study import train_run_name
 
     cfg = _compose()
-    assert train_run_name("pointpillars_cpu", cfg) == "pointpillars_cpu_ugv_leader_s0__train.epochs=4,train=cpu"
+    assert train_run_name("pointpillars_cpu", cfg) == "pointpillars_cpu_ugv_leader_s0__train.epochs=10,train=cpu"

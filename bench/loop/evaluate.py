@@ -116,7 +116,7 @@ def evaluate_frames(frames: Sequence[tuple[str, Any, torch.Tensor]], dataset: An
     Returns: {"ap", "recall", "val_frames", "fov_dropped_detections", "pr_curves"} (pr_curves feed
     the plots and are not serialised).
     """
-    from bench.eval.kitti_ap import evaluate
+    from bench.eval.kitti_ap import evaluate, pr_curves
     from bench.eval.recall import write_recall
 
     if not frames:
@@ -127,39 +127,9 @@ def evaluate_frames(frames: Sequence[tuple[str, Any, torch.Tensor]], dataset: An
     df = recall_tables(frames, recall_ks, recall_ious)
     write_recall(df, out_dir)
     try:
-        pr = precision_recall_curves(gts, preds, class_names)
+        pr = pr_curves(gts, preds, class_names, metrics=("3d", "bev"))
     except Exception as e:  # noqa: BLE001 - a plot must never cost a run its metrics
         log.warning("precision-recall curves unavailable (%s: %s); AP is unaffected", type(e).__name__, e)
         pr = {}
     return {"ap": ap, "recall": recall_block(df, recall_ks, recall_ious), "val_frames": len(frames),
             "fov_dropped_detections": dropped, "pr_curves": pr}
-
-
-def precision_recall_curves(gts: Sequence[Any], preds: Sequence[Any], classes: Sequence[str],
-                            metrics: Sequence[str] = ("3d", "bev")) -> dict[str, Any]:
-    """The devkit's interpolated precision at its 41 recall positions (0, 1/40, .., 1), per class,
-    metric and difficulty - the curves whose means are AP_R11 / AP_R40 - for the PR plots.
-
-    Built from :mod:`bench.eval`'s own matching and curve code (no second implementation);
-    returns ``{class: {metric: {difficulty: {"recall": [...], "precision": [...]}}}}``, fractions.
-    """
-    from bench.eval import kitti_ap as K
-    from bench.eval.curves import curves
-    from bench.eval.frames import flatten
-    from bench.eval.matching import class_stats
-
-    checked, _ = K._checked_predictions(preds)  # noqa: SLF001 - the evaluator's own validation
-    prep = K._Prepared(flatten(gts, with_score=False), flatten(checked, with_score=True))  # noqa: SLF001
-    recall = np.linspace(0.0, 1.0, 41)
-    out: dict[str, Any] = {}
-    for cls in classes:
-        for metric in metrics:
-            pg, pd_, ov, dc_ov = prep.pairs(metric)
-            for lvl, diff in enumerate(K.DIFFICULTIES):
-                st = class_stats(prep.gt, prep.det, pg, pd_, ov, dc_ov, cls, lvl, K.MIN_OVERLAP[metric][cls])
-                if st.n_gt.sum() == 0:
-                    continue
-                prec, _ = curves(st, None, False)
-                out.setdefault(cls, {}).setdefault(metric, {})[diff] = {"recall": recall.tolist(),
-                                                                        "precision": prec[0].tolist()}
-    return out
