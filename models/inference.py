@@ -7,8 +7,13 @@
   (the network computes the same function with one op fewer per layer);
 * BEV tensors and conv weights are channels-last, the layout oneDNN's CPU convolutions run fastest;
 * ``torch.inference_mode`` (no autograd bookkeeping);
-* ``precision="bf16"`` runs the network under ``torch.autocast(device, torch.bfloat16)`` (AMX on
-  recent x86 CPUs); the head's maps come back as float32 before decoding.
+* ``precision="bf16"`` runs the BEV backbone - nearly all of the FLOPs - under
+  ``torch.autocast(device, torch.bfloat16)`` (AMX on recent x86 CPUs); the pillar / voxel
+  encoder and the head (one 1x1 convolution) stay float32. Why: the encoder reads raw
+  coordinates, which bf16's 8-bit mantissa rounds to 0.25 m at 40 m, and the head's bin logits
+  and residuals are compared at fine resolution; bf16 everywhere cost Pillar-Bin 2.2 Car BEV AP
+  on the synthetic val split, a bf16 encoder alone still 1.9 (measured,
+  ``results/benchmarks/bf16_ap.md``).
 
 The stage methods (``voxelize``, ``encode``, ``backbone``, ``head``) let the profiler time each stage.
 """
@@ -113,16 +118,17 @@ class InferenceDetector(nn.Module):
 
     @torch.inference_mode()
     def backbone(self, bev: Tensor) -> Tensor:
-        return self.detector.backbone(bev)
+        with self._autocast():                                   # the only bf16 stage (module doc)
+            return self.detector.backbone(bev)
 
     @torch.inference_mode()
     def head(self, features: Tensor) -> Any:
-        out = self.detector.head(features)
+        with torch.autocast(self.device.type, enabled=False):   # float32 head (see the module doc)
+            out = self.detector.head(features.float())
         return _to_float(out)
 
     def forward(self, points: Sequence[Tensor]) -> Any:
-        with torch.inference_mode(), self._autocast():
-            return self.head(self.backbone(self.encode(self.voxelize(points))))
+        return self.head(self.backbone(self.encode(self.voxelize(points))))
 
     def predict(self, points: Sequence[Tensor]) -> list[FramePredictions]:
         out = self(points)

@@ -67,11 +67,10 @@ def count_flops(detector: nn.Module, points: Tensor, autocast: Callable[[], Cont
 def _stages(detector: nn.Module) -> tuple[Callable, Callable, Callable, Callable, nn.Module, Callable]:
     """(voxelize, encode, backbone, head, inner detector, autocast) of a
     :class:`models.detector.Detector` or of a :class:`models.inference.InferenceDetector`
-    (whose stage methods apply its layout changes; its bf16 autocast is re-entered here)."""
+    (whose stage methods apply its layout changes and its precision)."""
     if hasattr(detector, "voxelize") and hasattr(detector, "detector"):
         inner = detector.detector
-        return (detector.voxelize, detector.encode, detector.backbone, detector.head, inner,
-                getattr(detector, "_autocast", contextlib.nullcontext))
+        return (detector.voxelize, detector.encode, detector.backbone, detector.head, inner, contextlib.nullcontext)
     return (detector.voxelizer, detector.encoder, detector.backbone, detector.head, detector, contextlib.nullcontext)
 
 
