@@ -2,7 +2,7 @@ seed: 0
 device: cpu
 threads: null
 data_dir: /tmp/pose_d1
-results_dir: /tmp/pose_full
+results_dir: /tmp/pose10
 out_dir: results/pose_study
 models:
 - pointpillars_cpu
@@ -15,7 +15,7 @@ checkpoints:
 train:
   preset: cpu
   overrides:
-  - train.epochs=4
+  - train.epochs=10
   retrain: false
 sequences:
   paths:
@@ -44,6 +44,7 @@ pose:
     relock_sigma_m: 1.0
     max_coast: 5
     flip_speed: 0.3
+    drop_after: 30
   gating_taus:
   - 0.3
   - 0.5

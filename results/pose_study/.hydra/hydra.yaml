@@ -112,13 +112,13 @@ hydra:
     hydra:
     - hydra.mode=RUN
     task:
-    - results_dir=/tmp/pose_full
+    - results_dir=/tmp/pose10
     - data_dir=/tmp/pose_d1
     - out_dir=results/pose_study
   job:
     name: pose_study
     chdir: false
-    override_dirname: data_dir=/tmp/pose_d1,out_dir=results/pose_study,results_dir=/tmp/pose_full
+    override_dirname: data_dir=/tmp/pose_d1,out_dir=results/pose_study,results_dir=/tmp/pose10
     id: ???
     num: ???
     config_name: pose_study

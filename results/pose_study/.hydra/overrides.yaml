@@ -1,3 +1,3 @@
-- results_dir=/tmp/pose_full
+- results_dir=/tmp/pose10
 - data_dir=/tmp/pose_d1
 - out_dir=results/pose_study
