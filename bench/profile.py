@@ -103,7 +103,7 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     if cfg.fast_path or cfg.precision != "fp32":
         from models.inference import InferenceDetector
 
-        runner = InferenceDetector(model, precision=cfg.precision)
+        runner = InferenceDetector(model, precision=cfg.precision, bf16_stages=tuple(cfg.get("bf16_stages", ["backbone"])))
     with PeakMemory(device) as mem:
         speed = measure_speed(runner, clouds, device, warmup=int(cfg.warmup), iterations=int(cfg.iterations),
                               precision=str(cfg.precision), params=params)

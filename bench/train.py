@@ -192,7 +192,7 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
             "skipped_frames": skipped}
 
 
-def _predictor(model: torch.nn.Module, precision: str) -> torch.nn.Module:
+def _predictor(model: torch.nn.Module, precision: str, bf16_stages: Sequence[str] = ("backbone",)) -> torch.nn.Module:
     """What the val split is predicted with: the model itself in fp32, models.inference's fast
     path under bf16 autocast for ``eval.precision=bf16`` (AP of the deployed low-precision form)."""
     if precision not in ("fp32", "bf16"):
@@ -201,10 +201,11 @@ def _predictor(model: torch.nn.Module, precision: str) -> torch.nn.Module:
         return model
     from models.inference import InferenceDetector
 
-    return InferenceDetector(model, precision=precision)
+    return InferenceDetector(model, precision=precision, bf16_stages=bf16_stages)
 
 
-def _speed_runner(model: torch.nn.Module, fast_path: bool, precision: str = "fp32") -> torch.nn.Module:
+def _speed_runner(model: torch.nn.Module, fast_path: bool, precision: str = "fp32",
+                  bf16_stages: Sequence[str] = ("backbone",)) -> torch.nn.Module:
     """The deployed form of ``model`` that speed is measured on: models.inference's fast path
     (BN folded, channels-last, ``precision``) when asked and available, else the model itself."""
     if not fast_path:
@@ -212,7 +213,7 @@ def _speed_runner(model: torch.nn.Module, fast_path: bool, precision: str = "fp3
     try:
         from models.inference import InferenceDetector
 
-        return InferenceDetector(model, precision=precision)
+        return InferenceDetector(model, precision=precision, bf16_stages=bf16_stages)
     except Exception as e:  # noqa: BLE001 - timing the plain model is still a valid measurement
         log.warning("inference fast path unavailable for %s (%s: %s); timing the plain model",
                     type(model).__name__, type(e).__name__, e)
@@ -235,7 +236,8 @@ def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, 
 
     e = cfg.eval
     precision = str(e.get("precision", "fp32"))
-    predictor = _predictor(model, precision)
+    stages = tuple(e.get("bf16_stages", ("backbone",)))
+    predictor = _predictor(model, precision, stages)
     loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
                                 epoch=0, rank=ctx.rank, world_size=ctx.world_size,
                                 limit=e.max_frames if ctx.distributed else None)
@@ -253,7 +255,7 @@ def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, 
                              fov_only=e.fov_only, bootstrap=e.bootstrap, seed=cfg.seed, relaxed=e.relaxed,
                              recall_ks=e.recall_ks, recall_ious=e.recall_ious)
     clouds = [val_ds[i].points.to(device) for i in range(min(e.speed.frames, len(val_ds)))]
-    speed = measure_speed(_speed_runner(model, e.speed.fast_path, precision), clouds, device, warmup=e.speed.warmup,
+    speed = measure_speed(_speed_runner(model, e.speed.fast_path, precision, stages), clouds, device, warmup=e.speed.warmup,
                           iterations=e.speed.iterations, precision=precision,
                           params=sum(p.numel() for p in model.parameters()))
     artifacts = {"predictions": "predictions/", "recall_csv": "recall.csv", "recall_png": "recall.png", "bev": []}

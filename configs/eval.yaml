@@ -13,6 +13,7 @@ show_intervals: true   # print the intervals under the table
 # Or evaluate a trained checkpoint on its run's val split (bench.eval.from_checkpoint):
 checkpoint: null       # RUN/checkpoints/epoch_NNN.pt of a bench.train run (its metrics.json gives the config)
 precision: fp32        # fp32 | bf16 (models.inference's bf16 fast path)
+bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in bf16
 out_dir: null          # default RUN/eval_<precision>/
 max_frames: null       # first N val frames only (null: the run's own eval.max_frames)
 device: cpu            # cpu | cuda | auto

@@ -7,6 +7,7 @@ defaults:
 seed: 0
 device: auto              # cpu | cuda | cuda:N | auto
 precision: fp32           # fp32 | bf16 (models.inference.InferenceDetector)
+bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in bf16
 fast_path: true           # BN folding + channels-last (models.inference); false = the plain Detector
 checkpoint: null          # a bench.train checkpoint (.pt), an OpenPCDet one (model_state) or a state dict
 points: null              # KITTI .bin file(s): one path or a list; null = synthetic frames

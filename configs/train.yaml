@@ -26,6 +26,7 @@ dist:
 
 eval:
   precision: fp32       # fp32 | bf16: predict (and time) the val split under bf16 autocast (models.inference)
+  bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in bf16 (models.inference)
   batch_size: 1
   num_workers: 0
   max_frames: null      # evaluate only the first N val frames (null = all)

@@ -7,13 +7,13 @@
   (the network computes the same function with one op fewer per layer);
 * BEV tensors and conv weights are channels-last, the layout oneDNN's CPU convolutions run fastest;
 * ``torch.inference_mode`` (no autograd bookkeeping);
-* ``precision="bf16"`` runs the BEV backbone - nearly all of the FLOPs - under
-  ``torch.autocast(device, torch.bfloat16)`` (AMX on recent x86 CPUs); the pillar / voxel
-  encoder and the head (one 1x1 convolution) stay float32. Why: the encoder reads raw
-  coordinates, which bf16's 8-bit mantissa rounds to 0.25 m at 40 m, and the head's bin logits
-  and residuals are compared at fine resolution; bf16 everywhere cost Pillar-Bin 2.2 Car BEV AP
-  on the synthetic val split, a bf16 encoder alone still 1.9 (measured,
-  ``results/benchmarks/bf16_ap.md``).
+* ``precision="bf16"`` runs the stages in ``bf16_stages`` (default: the BEV backbone alone,
+  nearly all of the FLOPs) under ``torch.autocast(device, torch.bfloat16)`` (AMX on recent x86
+  CPUs); the others stay float32. Why not everything: the encoder reads raw coordinates, which
+  bf16's 8-bit mantissa rounds to 0.25 m at 40 m, and the head's bin logits and residuals are
+  compared at fine resolution; with all three stages in bf16 Pillar-Bin lost 2.2 Car BEV AP on
+  the synthetic val split, with encoder + backbone 1.9, with the backbone alone none
+  (``results/benchmarks/bf16_ap.md``).
 
 The stage methods (``voxelize``, ``encode``, ``backbone``, ``head``) let the profiler time each stage.
 """
@@ -30,6 +30,7 @@ from models.detector import Detector
 from models.types import FramePredictions, Voxels
 
 PRECISIONS = ("fp32", "bf16")
+BF16_STAGES = ("encoder", "backbone", "head")
 
 
 @torch.no_grad()
@@ -81,10 +82,14 @@ class InferenceDetector(nn.Module):
     """A detector prepared for fast inference (see module doc). Call -> raw head output."""
 
     def __init__(self, detector: Detector, precision: str = "fp32", fold_bn: bool = True,
-                 channels_last: bool = True) -> None:
+                 channels_last: bool = True, bf16_stages: Sequence[str] = ("backbone",)) -> None:
         super().__init__()
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r}; choose one of {PRECISIONS}")
+        bad = sorted(set(bf16_stages) - set(BF16_STAGES))
+        if bad:
+            raise ValueError(f"bf16_stages={list(bf16_stages)}: unknown {bad}; choose from {list(BF16_STAGES)}")
+        self.bf16_stages = tuple(bf16_stages)
         det = copy.deepcopy(detector).eval()
         self.folded = fold_batchnorm(det) if fold_bn else 0
         for m in det.modules():
@@ -102,10 +107,10 @@ class InferenceDetector(nn.Module):
     def device(self) -> torch.device:
         return next(self.detector.parameters()).device
 
-    def _autocast(self) -> contextlib.AbstractContextManager:
-        if self.precision == "bf16":
-            return torch.autocast(self.device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+    def _autocast(self, stage: str) -> contextlib.AbstractContextManager:
+        """bf16 autocast for ``stage`` when it is one of ``bf16_stages``, float32 otherwise."""
+        bf16 = self.precision == "bf16" and stage in self.bf16_stages
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16)
 
     @torch.inference_mode()
     def voxelize(self, points: Sequence[Tensor]) -> Voxels:
@@ -113,18 +118,19 @@ class InferenceDetector(nn.Module):
 
     @torch.inference_mode()
     def encode(self, voxels: Voxels) -> Tensor:
-        x = self.detector.encoder(voxels)
+        with self._autocast("encoder"):
+            x = self.detector.encoder(voxels).float()
         return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
 
     @torch.inference_mode()
     def backbone(self, bev: Tensor) -> Tensor:
-        with self._autocast():                                   # the only bf16 stage (module doc)
+        with self._autocast("backbone"):
             return self.detector.backbone(bev)
 
     @torch.inference_mode()
     def head(self, features: Tensor) -> Any:
-        with torch.autocast(self.device.type, enabled=False):   # float32 head (see the module doc)
-            out = self.detector.head(features.float())
+        with self._autocast("head"):
+            out = self.detector.head(features if "head" in self.bf16_stages else features.float())
         return _to_float(out)
 
     def forward(self, points: Sequence[Tensor]) -> Any:

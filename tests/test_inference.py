@@ -59,6 +59,24 @@ def test_bf16_close_to_fp32():
         InferenceDetector(det, "fp16")
 
 
+def test_bf16_stages_choose_what_runs_in_bf16():
+    det = _model()
+    vox = det.voxelizer([_cloud(3)])
+    default = InferenceDetector(det, "bf16")                       # the backbone alone
+    assert default.bf16_stages == ("backbone",)
+    assert default.encode(vox).dtype == torch.float32
+    feats = default.backbone(default.encode(vox))
+    assert feats.dtype == torch.bfloat16
+    everything = InferenceDetector(det, "bf16", bf16_stages=("encoder", "backbone", "head"))
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        ref = det.encoder(vox)                                     # bf16 encoder = the encoder under autocast
+    torch.testing.assert_close(everything.encode(vox), ref.float(), atol=0.05, rtol=0.05)
+    assert not torch.equal(everything.encode(vox), default.encode(vox))
+    assert everything(_cloud(3)[None].unbind(0)).cls.dtype == torch.float32
+    with pytest.raises(ValueError, match="unknown \\['neck'\\]"):
+        InferenceDetector(det, "bf16", bf16_stages=("backbone", "neck"))
+
+
 def test_fold_needs_eval_mode():
     det = _model().train()
     with pytest.raises(ValueError, match="eval-mode"):

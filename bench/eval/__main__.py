@@ -48,7 +48,8 @@ def _checkpoint(cfg: DictConfig) -> None:
     from bench.eval.kitti_ap import format_table
 
     rec = evaluate_checkpoint(_abs(cfg.checkpoint), precision=str(cfg.precision), out_dir=_abs(cfg.out_dir),
-                              max_frames=cfg.max_frames, device=str(cfg.device))
+                              max_frames=cfg.max_frames, device=str(cfg.device),
+                              bf16_stages=tuple(cfg.bf16_stages))
     print(format_table(rec["ap"]))
     out = _abs(cfg.out_dir) or Path(rec["run_dir"]) / f"eval_{rec['precision']}"
     print(json.dumps({"eval_json": str(out / "eval.json"), "precision": rec["precision"], "frames": rec["val_frames"],

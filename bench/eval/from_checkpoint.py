@@ -1,5 +1,5 @@
 """Evaluate a trained checkpoint on its run's val split: ``python -m bench.eval checkpoint=PATH
-[precision=fp32|bf16] [out_dir=DIR] [max_frames=N] [device=cpu|cuda]`` (quote a path that holds
+[precision=fp32|bf16] [bf16_stages=[backbone]] [out_dir=DIR] [max_frames=N] [device=cpu|cuda]`` (quote a path that holds
 ``=``, as run folders of sweeps do: ``checkpoint='results/runs/a__train=smoke/checkpoints/epoch_002.pt'``).
 
 What OpenPCDet's ``tools/test.py --ckpt`` does, through this harness's own evaluation: the run's
@@ -34,7 +34,8 @@ def run_config(checkpoint: Path) -> tuple[Path, Any]:
 
 
 def evaluate_checkpoint(checkpoint: Path, precision: str = "fp32", out_dir: Path | None = None,
-                        max_frames: int | None = None, device: str = "cpu") -> dict[str, Any]:
+                        max_frames: int | None = None, device: str = "cpu",
+                        bf16_stages: tuple[str, ...] = ("backbone",)) -> dict[str, Any]:
     """Predict, score and time the val split with ``checkpoint``; returns the ``eval.json`` record."""
     from bench.io_atomic import atomic_write_json
     from bench.loop import engine
@@ -43,6 +44,7 @@ def evaluate_checkpoint(checkpoint: Path, precision: str = "fp32", out_dir: Path
 
     run_dir, cfg = run_config(checkpoint)
     cfg.eval.precision = precision
+    cfg.eval.bf16_stages = list(bf16_stages)
     if max_frames is not None:  # else the run's own eval.max_frames, so fp32 reproduces its AP
         cfg.eval.max_frames = max_frames
     cfg.train.progress = False
@@ -55,7 +57,8 @@ def evaluate_checkpoint(checkpoint: Path, precision: str = "fp32", out_dir: Path
     val = engine.build_dataset(cfg.dataset, cfg.dataset.val_split, cfg.model.point_cloud_range, train=False)
     block = evaluate(cfg, model, val, device, out_dir)
     record = {"checkpoint": weights, "run_dir": str(run_dir), "model": cfg.model.name, "dataset": cfg.dataset.name,
-              "precision": precision, "device": device, **{k: block[k] for k in ("ap", "recall", "val_frames")},
+              "precision": precision, "bf16_stages": list(bf16_stages) if precision == "bf16" else None,
+              "device": device, **{k: block[k] for k in ("ap", "recall", "val_frames")},
               "memory": {"inference": block["inference_memory"]}, "speed": block["speed"],
               "artifacts": block["artifacts"]}
     atomic_write_json(out_dir / "eval.json", record)

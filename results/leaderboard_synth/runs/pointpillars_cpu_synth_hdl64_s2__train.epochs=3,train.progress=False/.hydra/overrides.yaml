@@ -1,0 +1,5 @@
+- seed=2
+- model=pointpillars_cpu
+- train.epochs=3
+- results_dir=results/leaderboard_synth
+- train.progress=False

@@ -1,0 +1,5 @@
+- seed=0
+- model=second_lite_cpu
+- train.epochs=3
+- results_dir=results/leaderboard_synth
+- train.progress=False
