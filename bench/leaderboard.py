@@ -85,10 +85,21 @@ class Group:
         return self.runs[0].get("experiment")
 
 
+def _config_key(record: dict[str, Any]) -> str:
+    """The record's configuration key under today's rule (``bench.loop.config.config_group_key``,
+    recomputed from its resolved config, so runs recorded before a new key with a neutral default
+    still group with later ones), else the stored key, else the run name."""
+    from bench.loop.config import config_group_key
+
+    if isinstance(record.get("config"), dict) and record["config"]:
+        return config_group_key(record["config"])
+    return record.get("config_key") or record.get("run_name")
+
+
 def group_runs(records: Iterable[dict[str, Any]]) -> list[Group]:
     groups: dict[str, Group] = {}
     for r in records:
-        key = r.get("config_key") or r.get("run_name")
+        key = _config_key(r)
         groups.setdefault(key, Group(key, r.get("group") or r.get("model", "?"))).runs.append(r)
     return sorted(groups.values(), key=lambda g: g.label)
 

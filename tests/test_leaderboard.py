@@ -84,3 +84,20 @@ def test_cli_names_missing_results_dir(tmp_path: Path) -> None:
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert str(tmp_path / "nope" / "runs") in proc.stderr
+
+
+def test_runs_recorded_before_a_neutral_key_group_with_later_ones():
+    """A run whose resolved config lacks eval.bf16_stages (recorded before the key existed) and
+    one that has it at fp32 are one configuration: the key is recomputed from the config."""
+    from bench.leaderboard import group_runs
+    from bench.loop.config import config_group_key
+    from fixtures.fixture_runs import completed
+
+    base = {"model": {"name": "pointpillars_cpu"}, "train": {"epochs": 3}, "eval": {"batch_size": 1}}
+    old, new, bf16 = (completed("pointpillars_cpu", s, 50.0, 30.0) for s in (0, 1, 2))
+    old["config"] = {**base, "eval": {"batch_size": 1, "precision": "fp32"}}
+    new["config"] = {**base, "eval": {"batch_size": 1, "precision": "fp32", "bf16_stages": ["backbone"]}}
+    bf16["config"] = {**base, "eval": {"batch_size": 1, "precision": "bf16", "bf16_stages": ["backbone"]}}
+    assert config_group_key(old["config"]) == config_group_key(new["config"]) != config_group_key(bf16["config"])
+    groups = group_runs([old, new, bf16])
+    assert sorted(len(g.runs) for g in groups) == [1, 2]

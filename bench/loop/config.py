@@ -52,6 +52,13 @@ def config_group_key(config: dict[str, Any]) -> str:
     d = dict(pruned.pop("dist", None) or {})
     if d.get("sync_bn"):
         pruned["dist"] = {"sync_bn": True}
+    # Evaluation precision: fp32 (or a record from before the key existed) is one configuration,
+    # whatever bf16_stages says, since the stages only matter under bf16.
+    ev = dict(pruned.get("eval") or {})
+    if ev.get("precision", "fp32") == "fp32":
+        ev.pop("precision", None)
+        ev.pop("bf16_stages", None)
+        pruned["eval"] = ev
     blob = json.dumps(pruned, sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
