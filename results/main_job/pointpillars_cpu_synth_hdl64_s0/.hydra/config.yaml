@@ -9,6 +9,9 @@ dist:
   sync_bn: false
   timeout_s: 300
 eval:
+  precision: fp32
+  bf16_stages:
+  - backbone
   batch_size: 1
   num_workers: 0
   max_frames: null

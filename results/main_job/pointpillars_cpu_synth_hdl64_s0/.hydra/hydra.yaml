@@ -140,18 +140,18 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/main
+    cwd: /tmp/fresh/main
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/configs
+    - path: /tmp/fresh/main/configs
       schema: file
       provider: main
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/runs/pointpillars_cpu_synth_hdl64_s0
+    output_dir: /tmp/fresh/main/results/runs/pointpillars_cpu_synth_hdl64_s0
     choices:
       experiment: null
       train: cpu
