@@ -5,8 +5,8 @@ one process holding all of it (same seed, sync BN, gradient clipping on), throug
 Both runs are in float64. In float32 the two runs sum the same terms in different orders (BN
 statistics over one frame per rank, then all-reduced; DDP's averaged gradient buckets), and this
 network at initialisation amplifies that rounding: its backbone and PFN gradients differ by
-1-5 % between the two summation orders, while the same comparison in float64 agrees to ~1e-12
-(what this test now checks, at tolerances float32 could not meet). Float64 therefore
+1-5 % between the two summation orders (what this test measured when it ran in float32),
+while in float64 the same comparison meets the 1e-8 / 1e-9 tolerances below. Float64 therefore
 tests what the test is for - that the distributed algorithm (sampler split, per-frame
 augmentation and point shuffle, synchronised BN forward and backward, DDP's gradient averaging,
 clipping, AdamW, one-cycle) is the single-process one - without float32 noise hiding a real bug.
