@@ -105,3 +105,16 @@ def test_train_step_pointpillars_cpu(benchmark, points):
         return loss.detach()
     step()
     assert torch.isfinite(benchmark(step))
+
+
+@needs_frame
+@pytest.mark.benchmark(group="voxelize-sort-kitti")
+@pytest.mark.parametrize("impl", ["radix", "torch"])
+def test_voxel_key_sort(benchmark, points, impl):
+    """The voxelizer's largest step: stably sorting the frame's linear cell keys (0.16 m pillars)."""
+    from models.encoders.voxelize import stable_argsort
+    c = torch.floor((points[:, :2] - torch.tensor(PP_RANGE[:2])) / 0.16).long()
+    keys = (c[:, 1] * 432 + c[:, 0]).clamp(0, 432 * 496)
+    sort = (lambda: stable_argsort(keys, 432 * 496 + 1)) if impl == "radix" else \
+        (lambda: torch.sort(keys, stable=True).indices)
+    assert torch.equal(benchmark(sort), torch.sort(keys, stable=True).indices)

@@ -196,8 +196,9 @@ def stable_argsort(keys: Tensor, bound: int) -> Tensor:
 
     On CPU: least-significant-digit radix sort in 16-bit digits through numpy, whose stable sort
     *is* a radix sort for integers of 16 bits or less - O(N) a pass. torch's CPU sort is a
-    comparison sort: 7x slower on the 19k-point KITTI frame (measured: 1.03 ms against 0.14 ms
-    for two passes), and the voxelizer's largest cost. Elsewhere (CUDA) torch's own sort.
+    comparison sort, the voxelizer's largest cost: 1.7x slower on frame 000134's cell keys
+    (median 360 against 216 us, ``tests/bench_models.py::test_voxel_key_sort``,
+    results/benchmarks/voxel_key_sort.json). Elsewhere (CUDA) torch's own sort.
     """
     if keys.device.type != "cpu" or len(keys) < 2:
         return torch.sort(keys, stable=True).indices
