@@ -26,11 +26,10 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any, Callable, Hashable, Sequence
-
-import warnings
 
 import torch
 import torch.distributed as dist

@@ -101,9 +101,10 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     clouds = [c.to(device) for c in clouds]
     runner: torch.nn.Module = model
     if cfg.fast_path or cfg.precision != "fp32":
-        from models.inference import InferenceDetector
+        from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 
-        runner = InferenceDetector(model, precision=cfg.precision, bf16_stages=tuple(cfg.get("bf16_stages", ["backbone"])))
+        runner = InferenceDetector(model, precision=cfg.precision,
+                                   bf16_stages=tuple(cfg.get("bf16_stages", DEFAULT_BF16_STAGES)))
     with PeakMemory(device) as mem:
         speed = measure_speed(runner, clouds, device, warmup=int(cfg.warmup), iterations=int(cfg.iterations),
                               precision=str(cfg.precision), params=params)

@@ -137,8 +137,9 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
         log.info("resume=true but %s holds no checkpoint: starting fresh", ckpt_dir)
 
     def state_dict(epoch_sums: dict[str, float] | None = None) -> dict[str, Any]:
-        # Each rank's RNG (train-time voxel sampling draws from it): a mid-epoch resume with the
-        # same world size restores every rank's own state. A collective: all ranks call it.
+        # Each rank's RNG state: a mid-epoch resume with the same world size restores every
+        # rank's own, so anything that samples during training continues as if uninterrupted.
+        # A collective: all ranks call it.
         rngs = D.gather_objects(seeding.rng_state(), ctx)
         return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict() if scaler else None,
@@ -192,7 +193,7 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
             "skipped_frames": skipped}
 
 
-def _predictor(model: torch.nn.Module, precision: str, bf16_stages: Sequence[str] = ("backbone",)) -> torch.nn.Module:
+def _predictor(model: torch.nn.Module, precision: str, bf16_stages: Sequence[str]) -> torch.nn.Module:
     """What the val split is predicted with: the model itself in fp32, models.inference's fast
     path under bf16 autocast for ``eval.precision=bf16`` (AP of the deployed low-precision form)."""
     if precision not in ("fp32", "bf16"):
@@ -204,16 +205,18 @@ def _predictor(model: torch.nn.Module, precision: str, bf16_stages: Sequence[str
     return InferenceDetector(model, precision=precision, bf16_stages=bf16_stages)
 
 
-def _speed_runner(model: torch.nn.Module, fast_path: bool, precision: str = "fp32",
-                  bf16_stages: Sequence[str] = ("backbone",)) -> torch.nn.Module:
-    """The deployed form of ``model`` that speed is measured on: models.inference's fast path
-    (BN folded, channels-last, ``precision``) when asked and available, else the model itself."""
+def _speed_runner(model: torch.nn.Module, predictor: torch.nn.Module, fast_path: bool) -> torch.nn.Module:
+    """The deployed form of ``model`` that speed is measured on: the bf16 ``predictor`` itself
+    (already the fast path), else models.inference's fp32 fast path (BN folded, channels-last)
+    when asked and available, else the model itself."""
     if not fast_path:
         return model
+    if predictor is not model:
+        return predictor
     try:
         from models.inference import InferenceDetector
 
-        return InferenceDetector(model, precision=precision, bf16_stages=bf16_stages)
+        return InferenceDetector(model, precision="fp32")
     except Exception as e:  # noqa: BLE001 - timing the plain model is still a valid measurement
         log.warning("inference fast path unavailable for %s (%s: %s); timing the plain model",
                     type(model).__name__, type(e).__name__, e)
@@ -236,8 +239,9 @@ def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, 
 
     e = cfg.eval
     precision = str(e.get("precision", "fp32"))
-    stages = tuple(e.get("bf16_stages", ("backbone",)))
-    predictor = _predictor(model, precision, stages)
+    from models.inference import DEFAULT_BF16_STAGES
+
+    predictor = _predictor(model, precision, tuple(e.get("bf16_stages", DEFAULT_BF16_STAGES)))
     loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
                                 epoch=0, rank=ctx.rank, world_size=ctx.world_size,
                                 limit=e.max_frames if ctx.distributed else None)
@@ -255,7 +259,7 @@ def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, 
                              fov_only=e.fov_only, bootstrap=e.bootstrap, seed=cfg.seed, relaxed=e.relaxed,
                              recall_ks=e.recall_ks, recall_ious=e.recall_ious)
     clouds = [val_ds[i].points.to(device) for i in range(min(e.speed.frames, len(val_ds)))]
-    speed = measure_speed(_speed_runner(model, e.speed.fast_path, precision, stages), clouds, device, warmup=e.speed.warmup,
+    speed = measure_speed(_speed_runner(model, predictor, e.speed.fast_path), clouds, device, warmup=e.speed.warmup,
                           iterations=e.speed.iterations, precision=precision,
                           params=sum(p.numel() for p in model.parameters()))
     artifacts = {"predictions": "predictions/", "recall_csv": "recall.csv", "recall_png": "recall.png", "bev": []}

@@ -31,6 +31,7 @@ from models.types import FramePredictions, Voxels
 
 PRECISIONS = ("fp32", "bf16")
 BF16_STAGES = ("encoder", "backbone", "head")
+DEFAULT_BF16_STAGES = ("backbone",)   # see the module doc
 
 
 @torch.no_grad()
@@ -82,7 +83,7 @@ class InferenceDetector(nn.Module):
     """A detector prepared for fast inference (see module doc). Call -> raw head output."""
 
     def __init__(self, detector: Detector, precision: str = "fp32", fold_bn: bool = True,
-                 channels_last: bool = True, bf16_stages: Sequence[str] = ("backbone",)) -> None:
+                 channels_last: bool = True, bf16_stages: Sequence[str] = DEFAULT_BF16_STAGES) -> None:
         super().__init__()
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r}; choose one of {PRECISIONS}")

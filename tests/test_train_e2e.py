@@ -144,7 +144,7 @@ def test_eval_of_a_checkpoint_reproduces_the_run_and_measures_bf16(multirun, tmp
         assert len(list((out / "predictions").glob("*.txt"))) == rec["val_frames"], (sorted(p.name for p in (out / "predictions").iterdir()), rec["val_frames"], _record(results, run_dir.name)["val_frames"])
         if precision == "fp32":
             assert rec["ap"] == _record(results, run_dir.name)["ap"]
-        assert "Car AP" in proc.stdout or "Car" in proc.stdout
+        assert "3d    AP:" in proc.stdout and "eval_json" in proc.stdout       # the devkit table, then the summary
     bad = subprocess.run([sys.executable, "-m", "bench.eval", f"checkpoint={tmp_path / 'nope.pt'}"], cwd=cwd,
                          env=_env(), capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "nope.pt" in bad.stderr

@@ -35,14 +35,16 @@ def run_config(checkpoint: Path) -> tuple[Path, Any]:
 
 def evaluate_checkpoint(checkpoint: Path, precision: str = "fp32", out_dir: Path | None = None,
                         max_frames: int | None = None, device: str = "cpu",
-                        bf16_stages: tuple[str, ...] = ("backbone",)) -> dict[str, Any]:
+                        bf16_stages: tuple[str, ...] | None = None) -> dict[str, Any]:
     """Predict, score and time the val split with ``checkpoint``; returns the ``eval.json`` record."""
     from bench.io_atomic import atomic_write_json
     from bench.loop import engine
     from bench.profile import load_weights
     from bench.train import evaluate
+    from models.inference import DEFAULT_BF16_STAGES
 
     run_dir, cfg = run_config(checkpoint)
+    bf16_stages = tuple(bf16_stages or DEFAULT_BF16_STAGES)
     cfg.eval.precision = precision
     cfg.eval.bf16_stages = list(bf16_stages)
     if max_frames is not None:  # else the run's own eval.max_frames, so fp32 reproduces its AP

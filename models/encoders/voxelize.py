@@ -96,7 +96,7 @@ class Voxelizer(nn.Module):
         if n_pts == 0:
             return self._empty(pts, batch_size, num_feat)
         # Per-axis (N,) ops rather than (N, 3) ones: below torch's parallel grain for one frame,
-        # so they run without thread-pool round trips, and contiguous (measured faster than (N, 3)).
+        # so they run without thread-pool round trips.
         (x0, y0, z0), (dx, dy, dz) = self.point_cloud_range[:3], self.voxel_size
         cx = torch.floor((pts[:, 0] - x0) / dx).long()
         cy = torch.floor((pts[:, 1] - y0) / dy).long()
