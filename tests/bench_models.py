@@ -63,6 +63,30 @@ def test_voxelize_spconv_reference(benchmark, points):
     assert v.shape[1:] == (32, 4)
 
 
+# SECOND's 3D voxels (5 points each): second_lite_cpu's 0.1 x 0.1 x 0.4 m and SECOND's own
+# 0.05 x 0.05 x 0.1 m. These grids (5.6M, 90M cells) take the voxelizer's sort path.
+SECOND_RANGE = [0.0, -40.0, -3.0, 70.4, 40.0, 1.0]
+SECOND_GRIDS = {"0.1x0.1x0.4": ([0.1, 0.1, 0.4], 20000), "0.05x0.05x0.1": ([0.05, 0.05, 0.1], 40000)}
+
+
+@needs_frame
+@pytest.mark.benchmark(group="voxelize-kitti-second")
+@pytest.mark.parametrize("grid", list(SECOND_GRIDS))
+@pytest.mark.parametrize("impl", ["ours", "spconv"])
+def test_voxelize_second_grid(benchmark, points, grid, impl):
+    vs, cap = SECOND_GRIDS[grid]
+    if impl == "ours":
+        run = Voxelizer(SECOND_RANGE, vs, 5, cap).eval()
+        out = benchmark(run, [points])
+        assert out.features.shape[1:] == (5, 4)
+    else:
+        pv = pytest.importorskip("spconv.pytorch.utils", reason="spconv not installed")
+        gen = pv.PointToVoxel(vsize_xyz=vs, coors_range_xyz=SECOND_RANGE, num_point_features=4,
+                              max_num_voxels=cap, max_num_points_per_voxel=5)
+        v, _, _ = benchmark(gen, points)
+        assert v.shape[1:] == (5, 4)
+
+
 @needs_frame
 @pytest.mark.benchmark(group="forward-kitti-pointpillars", min_rounds=5, warmup=True)
 @pytest.mark.parametrize("model, precision", [("pointpillars", "fp32"), ("pointpillars", "bf16"),

@@ -3,6 +3,7 @@ train-time random sampling, caps with counted warnings, empty and out-of-range c
 from __future__ import annotations
 
 import logging
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.encoders.voxelize import Voxelizer, grid_shape_of
+import models.encoders.voxelize as voxelize_module
+from models.encoders.voxelize import Voxelizer, first_point_of_cell, grid_shape_of
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLES = REPO.parent / "shared" / "kitti_samples"
@@ -20,6 +22,21 @@ needs_samples = pytest.mark.skipif(not FRAME.is_file(), reason=f"real KITTI fram
 
 PP_RANGE = [0.0, -39.68, -3.0, 69.12, 39.68, 1.0]
 PILLAR = [0.16, 0.16, 4.0]
+
+
+# The two ways to find each cell's first point: a table over the grid (pillar grids) and a sort
+# of the cell keys (big 3D grids). Every equality test below runs both.
+STRATEGIES = ["table", "sort"]
+
+
+@contextmanager
+def _strategy(name: str):
+    saved = voxelize_module.DENSE_TABLE_MAX_CELLS
+    voxelize_module.DENSE_TABLE_MAX_CELLS = saved if name == "table" else 0
+    try:
+        yield
+    finally:
+        voxelize_module.DENSE_TABLE_MAX_CELLS = saved
 
 
 def _frame() -> torch.Tensor:
@@ -43,11 +60,12 @@ def _assert_same(ours, ref):
 
 
 @needs_samples
+@pytest.mark.parametrize("strategy", STRATEGIES)
 @pytest.mark.parametrize("max_voxels", [40000, 2500])
-def test_equals_spconv_on_real_frame(max_voxels, caplog):
+def test_equals_spconv_on_real_frame(max_voxels, strategy, caplog):
     pts = _frame()
     vz = Voxelizer(PP_RANGE, PILLAR, 32, (16000, max_voxels)).eval()
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.WARNING), _strategy(strategy):
         out = vz([pts])
     _assert_same(out, _spconv(pts, PILLAR, PP_RANGE, 32, max_voxels))
     assert out.grid_shape == (1, 496, 432)
@@ -59,11 +77,13 @@ def test_equals_spconv_on_real_frame(max_voxels, caplog):
 
 
 @needs_samples
-def test_equals_spconv_voxels_small_cap_per_voxel():
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_equals_spconv_voxels_small_cap_per_voxel(strategy):
     """3D voxels (SECOND grid) and a per-voxel cap that bites: the first points in input order stay."""
     pts = _frame()
     rng, vs = [0.0, -40.0, -3.0, 70.4, 40.0, 1.0], [0.2, 0.2, 0.4]
-    out = Voxelizer(rng, vs, 3, 40000).eval()([pts])
+    with _strategy(strategy):
+        out = Voxelizer(rng, vs, 3, 40000).eval()([pts])
     ref = _spconv(pts, vs, rng, 3, 40000)
     assert (ref[2] == 3).any()
     _assert_same(out, ref)
@@ -71,14 +91,15 @@ def test_equals_spconv_voxels_small_cap_per_voxel():
 
 @settings(max_examples=25, deadline=None)
 @given(n=st.integers(0, 400), seed=st.integers(0, 2**16), max_points=st.integers(1, 6),
-       max_voxels=st.integers(1, 300))
-def test_equals_spconv_random(n, seed, max_points, max_voxels):
+       max_voxels=st.integers(1, 300), strategy=st.sampled_from(STRATEGIES))
+def test_equals_spconv_random(n, seed, max_points, max_voxels, strategy):
     g = torch.Generator().manual_seed(seed)
     rng, vs = [-2.0, -2.0, -1.0, 2.0, 2.0, 1.0], [0.5, 0.5, 1.0]
     # Points on a coarse lattice of cell centres and beyond the range (some out), many collisions.
     pts = torch.cat([(torch.randint(-10, 10, (n, 3), generator=g).float() * 0.25 + 0.125),
                      torch.rand(n, 1, generator=g)], dim=1)
-    out = Voxelizer(rng, vs, max_points, max_voxels).eval()([pts])
+    with _strategy(strategy):
+        out = Voxelizer(rng, vs, max_points, max_voxels).eval()([pts])
     if n == 0:
         assert out.features.shape == (0, max_points, 4)
         return
@@ -86,13 +107,15 @@ def test_equals_spconv_random(n, seed, max_points, max_voxels):
     _assert_same(out, ref)
 
 
-def test_batch_equals_frames_one_by_one():
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_batch_equals_frames_one_by_one(strategy):
     g = torch.Generator().manual_seed(0)
     rng, vs = [0.0, -4.0, -2.0, 8.0, 4.0, 2.0], [0.5, 0.5, 4.0]
     clouds = [torch.rand(n, 4, generator=g) * torch.tensor([9.0, 9.0, 4.0, 1.0]) - torch.tensor([0.5, 4.5, 2.0, 0.0])
               for n in (300, 0, 500)]
     vz = Voxelizer(rng, vs, 4, 40).eval()
-    batch = vz(clouds)
+    with _strategy(strategy):
+        batch = vz(clouds)
     start = 0
     for b, cloud in enumerate(clouds):
         one = vz([cloud])
@@ -159,6 +182,16 @@ def test_bad_input_is_named():
         grid_shape_of([0, 0, 0, 0, 1, 1], [0.1, 0.1, 0.1])
     with pytest.raises(ValueError, match="max_voxels"):
         Voxelizer(PP_RANGE, PILLAR, 32, (1, 2, 3))
+
+
+@pytest.mark.parametrize("n, bound", [(1, 1), (50, 3), (2000, 300), (5000, 70_000)])
+def test_first_point_of_cell_both_ways(n, bound):
+    g = torch.Generator().manual_seed(n)
+    lin = torch.randint(0, bound + 1, (n,), generator=g)          # bound: the sentinel cell
+    want = torch.tensor([n if k == bound else int(torch.nonzero(lin == k)[0]) for k in lin.tolist()])
+    for strategy in STRATEGIES:
+        with _strategy(strategy):
+            assert torch.equal(first_point_of_cell(lin, bound).long(), want), strategy
 
 
 @pytest.mark.parametrize("bound", [2, 300, 70_000, 5_000_000_000])

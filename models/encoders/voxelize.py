@@ -16,6 +16,13 @@ order is a uniform random k-subset, and it depends on the frame alone - not on t
 in or on the DDP rank that holds it, which a ``randperm`` over the concatenated batch would.
 
 Features keep the clouds' floating dtype (float64 clouds give float64 voxels).
+
+How, without a loop: (1) each point's cell key; (2) each point's *first point of its cell* - a
+min-reduced table over the grid for pillar-sized grids, a stable sort of the keys for big 3D
+grids (:func:`first_point_of_cell`); (3) the points that are their cell's first, counted in
+input order, number the voxels first-seen (a cumsum); (4) one stable 16-bit radix sort of the
+voxel ids groups the points, a point's rank in its group is its slot. spconv does this in one
+C++ pass with a hash table; this is ~40 torch ops, each O(N).
 """
 from __future__ import annotations
 
@@ -85,9 +92,7 @@ class Voxelizer(nn.Module):
         device = points[0].device
         batch_size = len(points)
         cap_v = self.max_voxels[0] if self.training else self.max_voxels[1]
-        cap_p = self.max_points_per_voxel
         nz, ny, nx = self.grid_shape
-        cells = nz * ny * nx
 
         pts = points[0] if batch_size == 1 else torch.cat(list(points), dim=0)
         if not pts.is_floating_point():
@@ -95,74 +100,60 @@ class Voxelizer(nn.Module):
         n_pts = len(pts)
         if n_pts == 0:
             return self._empty(pts, batch_size, num_feat)
-        # Per-axis (N,) ops rather than (N, 3) ones: below torch's parallel grain for one frame,
-        # so they run without thread-pool round trips.
+        # Per-axis (N,) int32 ops: below torch's parallel grain for one frame (no thread-pool round
+        # trips), and int32 halves the memory traffic of int64 - both measurable at 19k points.
         (x0, y0, z0), (dx, dy, dz) = self.point_cloud_range[:3], self.voxel_size
-        cx = torch.floor((pts[:, 0] - x0) / dx).long()
-        cy = torch.floor((pts[:, 1] - y0) / dy).long()
-        cz = torch.floor((pts[:, 2] - z0) / dz).long()
+        cx = torch.floor((pts[:, 0] - x0) / dx).int()
+        cy = torch.floor((pts[:, 1] - y0) / dy).int()
+        cz = torch.floor((pts[:, 2] - z0) / dz).int()
         inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny) & (cz >= 0) & (cz < nz)
-        lin = (cz * ny + cy) * nx + cx
+        lin = ((cz * ny + cy) * nx + cx).long()
         frame_of_point = None
         if batch_size > 1:
             sizes = torch.tensor([len(p) for p in points], device=device)
             frame_of_point = torch.repeat_interleave(torch.arange(batch_size, device=device), sizes)
-            lin = lin + frame_of_point * cells
-        # Points outside the range get a sentinel cell that sorts after every real one, so they
-        # need no boolean-mask gather; the sentinel segment is dropped below.
-        sentinel = batch_size * cells
+            lin = lin + frame_of_point * (nz * ny * nx)
+        # Points outside the range share one sentinel cell after every real one.
+        sentinel = batch_size * nz * ny * nx
         lin = torch.where(inside, lin, sentinel)
 
-        # Sort points by cell; ties stay in input order (the first points of a voxel lead).
-        perm = stable_argsort(lin, sentinel + 1)
-        lin_s = lin.index_select(0, perm)
-        new_seg = torch.empty_like(lin_s, dtype=torch.bool)
-        new_seg[0] = True
-        torch.ne(lin_s[1:], lin_s[:-1], out=new_seg[1:])
-        seg_id = torch.cumsum(new_seg, 0) - 1                                 # (N,) segment of each sorted point
-        seg_start = torch.nonzero(new_seg).squeeze(1)                         # (S,)
-        rank = torch.arange(n_pts, device=device) - seg_start.index_select(0, seg_id)  # position in the voxel
-        counts = torch.diff(seg_start, append=seg_start.new_tensor([n_pts]))
-        seg_lin = lin_s.index_select(0, seg_start)
-        num_seg = len(seg_start) - int(seg_lin[-1] == sentinel)               # real voxels
-        if num_seg == 0:
+        first = first_point_of_cell(lin, sentinel)                        # (N,)
+        vid, num_vox, vox_upto = _first_seen_ids(first)                   # (N,)
+        if num_vox == 0:
             return self._empty(pts, batch_size, num_feat)
+        frame_ends = None if batch_size == 1 else torch.cumsum(sizes, 0) - 1
+        vid, kept = self._cap(vid, num_vox, vox_upto, frame_ends, cap_v)
+        features, num_points, at = _fill_voxels(pts, vid, kept, self.max_points_per_voxel)
 
-        # First-seen order: a voxel's key is the input position of its earliest point, which the
-        # stable sort put at the segment's start.
-        first = perm.index_select(0, seg_start[:num_seg])
-        vox_order = _order_of_distinct(first, n_pts)                          # segment ids, first-seen
-        if batch_size == 1:
-            self._count_caps(torch.tensor([num_seg]), cap_v)
-            kept = min(num_seg, cap_v)
-            new_slot = torch.arange(num_seg, device=device).clamp(max=kept)   # slot = first-seen rank
-            kept_segs = vox_order[:kept]
-        else:
-            seg_frame = seg_lin[vox_order] // cells                           # frames come in order
-            frame_counts = torch.bincount(seg_frame, minlength=batch_size)
-            self._count_caps(frame_counts, cap_v)
-            frame_start = torch.cumsum(frame_counts, 0) - frame_counts
-            keep_vox = (torch.arange(num_seg, device=device) - frame_start[seg_frame]) < cap_v
-            kept = int(keep_vox.sum())
-            new_slot = torch.where(keep_vox, torch.cumsum(keep_vox, 0) - 1, kept)
-            kept_segs = vox_order[keep_vox]
-        # Each segment's voxel row; dropped voxels and the sentinel map to row ``kept`` (a dump).
-        slot_of_seg = torch.full((len(seg_start),), kept, device=device, dtype=torch.long)
-        slot_of_seg[vox_order] = new_slot
-        slot = slot_of_seg.index_select(0, seg_id)
-        # Points past a cap go to one dump row after the real ones.
-        ok = (slot < kept) & (rank < cap_p)
-        dst = torch.where(ok, slot * cap_p + rank, kept * cap_p)
-        flat = pts.new_zeros((kept * cap_p + 1, num_feat))
-        flat.index_copy_(0, dst, pts.index_select(0, perm))
-        features = flat[:-1].view(kept, cap_p, num_feat)
-
-        num_points = counts.index_select(0, kept_segs).clamp(max=cap_p)
         # A voxel's cell is its first point's: gathers, not int64 divisions of the linear index.
-        at = first.index_select(0, kept_segs)
-        frame = frame_of_point.index_select(0, at) if frame_of_point is not None else torch.zeros_like(at)
-        coords = torch.stack([frame, cz.index_select(0, at), cy.index_select(0, at), cx.index_select(0, at)], dim=1)
+        coords = torch.zeros((kept, 4), dtype=torch.long, device=device)
+        if frame_of_point is not None:
+            coords[:, 0] = frame_of_point.index_select(0, at)
+        coords[:, 1] = cz.index_select(0, at)
+        coords[:, 2] = cy.index_select(0, at)
+        coords[:, 3] = cx.index_select(0, at)
         return Voxels(features, num_points, coords, batch_size, self.grid_shape)
+
+    def _cap(self, vid: Tensor, num_vox: int, vox_upto: Tensor, frame_ends: Tensor | None,
+             cap_v: int) -> tuple[Tensor, int]:
+        """Keep each frame's first ``cap_v`` voxels: renumber the kept ones 0..kept-1 (still
+        first-seen, frames in order) and send the rest, and the outside sentinel, to ``kept``."""
+        if frame_ends is None:                                # one frame: ids are already ranks
+            self._count_caps(torch.tensor([num_vox]), cap_v)
+            kept = min(num_vox, cap_v)
+            return (vid.clamp(max=kept) if kept < num_vox else vid), kept
+        # Frames come in order, so a frame's voxels are a run of ids: count them at frame ends.
+        upto = vox_upto.index_select(0, frame_ends).long()
+        frame_counts = torch.diff(upto, prepend=upto.new_zeros(1))
+        self._count_caps(frame_counts, cap_v)
+        if int(frame_counts.max()) <= cap_v:
+            return vid, num_vox
+        frame_of_vox = torch.repeat_interleave(torch.arange(len(upto), device=vid.device), frame_counts)
+        keep = torch.arange(num_vox, device=vid.device) - (upto - frame_counts)[frame_of_vox] < cap_v
+        kept = int(keep.sum())
+        slot = torch.full((num_vox + 1,), kept, dtype=vid.dtype, device=vid.device)
+        slot[:num_vox] = torch.where(keep, torch.cumsum(keep, 0, dtype=vid.dtype) - 1, kept)
+        return slot.index_select(0, vid), kept
 
     def _check(self, points: Sequence[Tensor]) -> int:
         if len(points) == 0:
@@ -196,9 +187,9 @@ def stable_argsort(keys: Tensor, bound: int) -> Tensor:
 
     On CPU: least-significant-digit radix sort in 16-bit digits through numpy, whose stable sort
     *is* a radix sort for integers of 16 bits or less - O(N) a pass. torch's CPU sort is a
-    comparison sort, the voxelizer's largest cost: 1.7x slower on frame 000134's cell keys
-    (median 360 against 216 us, ``tests/bench_models.py::test_voxel_key_sort``,
-    results/benchmarks/voxel_key_sort.json). Elsewhere (CUDA) torch's own sort.
+    comparison sort: 1.7x slower on frame 000134's cell keys (median 360 against 216 us,
+    ``tests/bench_models.py::test_voxel_key_sort``, results/benchmarks/voxel_key_sort.json).
+    Elsewhere (CUDA) torch's own sort. Keys may be int32 or int64.
     """
     if keys.device.type != "cpu" or len(keys) < 2:
         return torch.sort(keys, stable=True).indices
@@ -212,15 +203,68 @@ def stable_argsort(keys: Tensor, bound: int) -> Tensor:
     return torch.from_numpy(order)
 
 
-def _order_of_distinct(positions: Tensor, n: int) -> Tensor:
-    """argsort of distinct ints in ``[0, n)`` without a sort: mark them, count the marks before
-    each (a cumsum over n), and scatter - O(n) where a sort of them would be O(k log k) and slower."""
-    mark = torch.zeros(n, dtype=torch.long, device=positions.device)
-    mark[positions] = 1
-    rank = (torch.cumsum(mark, 0) - 1).index_select(0, positions)
-    order = torch.empty_like(positions)
-    order[rank] = torch.arange(len(positions), device=positions.device)
-    return order
+# Cells up to this many (frames x grid) get a dense first-point table; bigger grids (SECOND's 3D
+# voxels: 5.6M cells at 0.1 x 0.1 x 0.4 m, 90M at 0.05 x 0.05 x 0.1 m) sort the points' keys.
+DENSE_TABLE_MAX_CELLS = 1 << 22
+
+
+def first_point_of_cell(lin: Tensor, sentinel: int) -> Tensor:
+    """For each point, the input index of the first point in its cell; ``N`` for the sentinel cell.
+
+    Args:
+        lin: (N,) int64 linear cell keys in ``[0, sentinel]``; ``sentinel`` marks points to drop.
+    """
+    n = len(lin)
+    if sentinel + 1 <= DENSE_TABLE_MAX_CELLS:
+        # A table over the grid, min-reduced: no sort at all (O(N + cells), cells small for pillars).
+        table = torch.full((sentinel + 1,), n, dtype=torch.int32, device=lin.device)
+        table.scatter_reduce_(0, lin, torch.arange(n, dtype=torch.int32, device=lin.device), "amin")
+        table[sentinel] = n
+        return table.index_select(0, lin)
+    # Sort points by cell (stable: a cell's first point leads its run) and spread each run's lead.
+    perm = stable_argsort(lin, sentinel + 1)
+    lin_s = lin.index_select(0, perm)
+    new_run = torch.empty(n, dtype=torch.bool, device=lin.device)
+    new_run[0] = True
+    torch.ne(lin_s[1:], lin_s[:-1], out=new_run[1:])
+    lead = perm.index_select(0, torch.nonzero(new_run).squeeze(1)).int()
+    first = torch.empty(n, dtype=torch.int32, device=lin.device)
+    first[perm] = lead.index_select(0, torch.cumsum(new_run, 0) - 1)
+    return first.masked_fill_(lin == sentinel, n)
+
+
+def _first_seen_ids(first: Tensor) -> tuple[Tensor, int, Tensor]:
+    """Number the cells in first-seen order. ``first`` (N,) from :func:`first_point_of_cell`.
+
+    Returns ``vid`` (N,) int32, each point's voxel id (``num_vox`` for dropped points),
+    ``num_vox``, and ``upto`` (N + 1,) int32, voxels first seen at or before each point.
+    """
+    n = len(first)
+    is_first = torch.empty(n + 1, dtype=torch.bool, device=first.device)
+    torch.eq(first, torch.arange(n, dtype=first.dtype, device=first.device), out=is_first[:n])
+    is_first[n] = True                           # index n: the sentinel voxel, numbered last
+    upto = torch.cumsum(is_first, 0, dtype=torch.int32)
+    num_vox = int(upto[n]) - 1
+    return upto.index_select(0, first) - 1, num_vox, upto
+
+
+def _fill_voxels(pts: Tensor, vid: Tensor, kept: int, cap_p: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Scatter points into (kept, cap_p, C) zero-padded voxels, each voxel's first points in input
+    order; ``vid`` (N,) in ``[0, kept]``, ``kept`` meaning dropped.
+
+    Returns features, num_points (kept,) and the input index (kept,) of each voxel's first point.
+    """
+    perm = stable_argsort(vid, kept + 1)         # grouped by voxel, input order inside a group
+    vid_s = vid.index_select(0, perm)
+    counts = torch.bincount(vid, minlength=kept + 1)
+    starts = (torch.cumsum(counts, 0) - counts).int()
+    rank = torch.arange(len(vid), dtype=torch.int32, device=vid.device) - starts.index_select(0, vid_s)
+    # Row ``kept`` is a dump for dropped points, its last slot for points past the per-voxel cap.
+    dst = torch.where(rank < cap_p, vid_s * cap_p + rank, (kept + 1) * cap_p - 1).long()
+    flat = pts.new_zeros(((kept + 1) * cap_p, pts.shape[1]))
+    flat.index_copy_(0, dst, pts.index_select(0, perm))
+    features = flat[: kept * cap_p].view(kept, cap_p, pts.shape[1])
+    return features, counts[:kept].clamp(max=cap_p), perm.index_select(0, starts[:kept])
 
 
 def voxel_centres(coords: Tensor, point_cloud_range: Sequence[float], voxel_size: Sequence[float],
@@ -231,4 +275,4 @@ def voxel_centres(coords: Tensor, point_cloud_range: Sequence[float], voxel_size
     return (coords[:, [3, 2, 1]].to(dtype) + 0.5) * vs + lo
 
 
-__all__ = ["Voxelizer", "grid_shape_of", "stable_argsort", "voxel_centres"]
+__all__ = ["Voxelizer", "first_point_of_cell", "grid_shape_of", "stable_argsort", "voxel_centres"]
