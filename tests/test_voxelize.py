@@ -108,11 +108,12 @@ def test_equals_spconv_random(n, seed, max_points, max_voxels, strategy):
 
 
 @pytest.mark.parametrize("strategy", STRATEGIES)
-def test_batch_equals_frames_one_by_one(strategy):
+@pytest.mark.parametrize("ns, capped", [((300, 0, 500), 4), ((0, 300, 500, 0), 4), ((20, 500), 2)])
+def test_batch_equals_frames_one_by_one(strategy, ns, capped):
     g = torch.Generator().manual_seed(0)
     rng, vs = [0.0, -4.0, -2.0, 8.0, 4.0, 2.0], [0.5, 0.5, 4.0]
     clouds = [torch.rand(n, 4, generator=g) * torch.tensor([9.0, 9.0, 4.0, 1.0]) - torch.tensor([0.5, 4.5, 2.0, 0.0])
-              for n in (300, 0, 500)]
+              for n in ns]
     vz = Voxelizer(rng, vs, 4, 40).eval()
     with _strategy(strategy):
         batch = vz(clouds)
@@ -126,8 +127,8 @@ def test_batch_equals_frames_one_by_one(strategy):
         assert torch.equal(batch.coords[sel, 1:], one.coords[:, 1:])
         assert torch.equal(batch.features[sel], one.features)
         assert torch.equal(batch.num_points[sel], one.num_points)
-    assert batch.batch_size == 3
-    assert vz.capped_frames == 4       # frames 0 and 2 exceed 40 voxels, in the batch and alone
+    assert batch.batch_size == len(ns)
+    assert vz.capped_frames == capped   # frames over 40 voxels, counted in the batch and alone
 
 
 def test_train_mode_keeps_the_first_points_too():
@@ -165,7 +166,10 @@ def test_train_mode_keeps_voxel_order_and_coords():
 
 def test_empty_and_out_of_range_clouds_give_no_voxels():
     vz = Voxelizer(PP_RANGE, PILLAR, 32, (16000, 40000)).eval()
-    far = torch.tensor([[-5.0, 0.0, 0.0, 0.5], [100.0, 0.0, 0.0, 0.1], [10.0, 0.0, 5.0, 0.2], [69.12, 0.0, 0.0, 0.0]])
+    # Out of range, on the upper bound, NaN, and far enough to overflow an int32 cell index.
+    far = torch.tensor([[-5.0, 0.0, 0.0, 0.5], [100.0, 0.0, 0.0, 0.1], [10.0, 0.0, 5.0, 0.2], [69.12, 0.0, 0.0, 0.0],
+                        [float("nan"), 0.0, 0.0, 0.0], [10.0, float("nan"), 0.0, 0.0],
+                        [0.16 * 2**32 + 1.0, 0.0, 0.0, 0.0], [1e30, 1e30, 0.0, 0.0]])
     for clouds in ([torch.zeros(0, 4)], [far], [torch.zeros(0, 4), far]):
         out = vz(clouds)
         assert out.features.shape == (0, 32, 4) and out.coords.shape == (0, 4) and out.num_points.shape == (0,)

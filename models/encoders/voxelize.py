@@ -100,13 +100,15 @@ class Voxelizer(nn.Module):
         n_pts = len(pts)
         if n_pts == 0:
             return self._empty(pts, batch_size, num_feat)
-        # Per-axis (N,) int32 ops: below torch's parallel grain for one frame (no thread-pool round
-        # trips), and int32 halves the memory traffic of int64 - both measurable at 19k points.
+        # Per-axis (N,) ops: below torch's parallel grain for one frame (no thread-pool round
+        # trips). The range test is on the floored floats, so NaN and huge coordinates are out
+        # before the int32 cast (int32: half the memory traffic of int64, measurable at 19k points).
         (x0, y0, z0), (dx, dy, dz) = self.point_cloud_range[:3], self.voxel_size
-        cx = torch.floor((pts[:, 0] - x0) / dx).int()
-        cy = torch.floor((pts[:, 1] - y0) / dy).int()
-        cz = torch.floor((pts[:, 2] - z0) / dz).int()
-        inside = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny) & (cz >= 0) & (cz < nz)
+        fx = torch.floor((pts[:, 0] - x0) / dx)
+        fy = torch.floor((pts[:, 1] - y0) / dy)
+        fz = torch.floor((pts[:, 2] - z0) / dz)
+        inside = (fx >= 0) & (fx < nx) & (fy >= 0) & (fy < ny) & (fz >= 0) & (fz < nz)
+        cx, cy, cz = fx.int(), fy.int(), fz.int()
         lin = ((cz * ny + cy) * nx + cx).long()
         frame_of_point = None
         if batch_size > 1:
@@ -121,7 +123,7 @@ class Voxelizer(nn.Module):
         vid, num_vox, vox_upto = _first_seen_ids(first)                   # (N,)
         if num_vox == 0:
             return self._empty(pts, batch_size, num_feat)
-        frame_ends = None if batch_size == 1 else torch.cumsum(sizes, 0) - 1
+        frame_ends = None if batch_size == 1 else torch.cumsum(sizes, 0)
         vid, kept = self._cap(vid, num_vox, vox_upto, frame_ends, cap_v)
         features, num_points, at = _fill_voxels(pts, vid, kept, self.max_points_per_voxel)
 
@@ -142,8 +144,10 @@ class Voxelizer(nn.Module):
             self._count_caps(torch.tensor([num_vox]), cap_v)
             kept = min(num_vox, cap_v)
             return (vid.clamp(max=kept) if kept < num_vox else vid), kept
-        # Frames come in order, so a frame's voxels are a run of ids: count them at frame ends.
-        upto = vox_upto.index_select(0, frame_ends).long()
+        # Frames come in order, so a frame's voxels are a run of ids: count them at frame ends
+        # (``frame_ends`` (B,) exclusive; position e counts the voxels first seen before e).
+        before = torch.cat([vox_upto.new_zeros(1), vox_upto[:-1]])
+        upto = before.index_select(0, frame_ends).long()
         frame_counts = torch.diff(upto, prepend=upto.new_zeros(1))
         self._count_caps(frame_counts, cap_v)
         if int(frame_counts.max()) <= cap_v:
