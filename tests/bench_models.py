@@ -18,6 +18,7 @@ import pytest
 import torch
 
 from models.build import build_detector, compose_model
+from models.encoders import voxelize
 from models.encoders.voxelize import Voxelizer
 from models.inference import InferenceDetector
 
@@ -71,11 +72,15 @@ SECOND_GRIDS = {"0.1x0.1x0.4": ([0.1, 0.1, 0.4], 20000), "0.05x0.05x0.1": ([0.05
 
 @needs_frame
 @pytest.mark.benchmark(group="voxelize-kitti-second")
-@pytest.mark.parametrize("grid", list(SECOND_GRIDS))
-@pytest.mark.parametrize("impl", ["ours", "spconv"])
-def test_voxelize_second_grid(benchmark, points, grid, impl):
+@pytest.mark.parametrize("grid, impl", [(g, i) for g in SECOND_GRIDS for i in ("ours", "spconv")]
+                         + [("0.1x0.1x0.4", "ours-table")])
+def test_voxelize_second_grid(benchmark, points, grid, impl, monkeypatch):
+    """``ours-table`` forces the grid table at 5.6M cells: why the sort path takes grids over
+    ``DENSE_TABLE_MAX_CELLS`` (the 90M-cell grid would need a 360 MB table)."""
     vs, cap = SECOND_GRIDS[grid]
-    if impl == "ours":
+    if impl.startswith("ours"):
+        if impl == "ours-table":
+            monkeypatch.setattr(voxelize, "DENSE_TABLE_MAX_CELLS", 1 << 30)
         run = Voxelizer(SECOND_RANGE, vs, 5, cap).eval()
         out = benchmark(run, [points])
         assert out.features.shape[1:] == (5, 4)
