@@ -153,7 +153,7 @@ class Voxelizer(nn.Module):
         if int(frame_counts.max()) <= cap_v:
             return vid, num_vox
         frame_of_vox = torch.repeat_interleave(torch.arange(len(upto), device=vid.device), frame_counts)
-        keep = torch.arange(num_vox, device=vid.device) - (upto - frame_counts)[frame_of_vox] < cap_v
+        keep = (torch.arange(num_vox, device=vid.device) - (upto - frame_counts)[frame_of_vox]) < cap_v
         kept = int(keep.sum())
         slot = torch.full((num_vox + 1,), kept, dtype=vid.dtype, device=vid.device)
         slot[:num_vox] = torch.where(keep, torch.cumsum(keep, 0, dtype=vid.dtype) - 1, kept)
