@@ -58,10 +58,12 @@ def test_dying_rank_stops_the_job_and_resume_completes(data_dir: Path, tmp_path:
     assert took < 200, f"the job took {took:.0f} s to stop (collective timeout 60 s)"
     (run,) = list((results / "runs").iterdir())
     rec = json.loads((run / "metrics.json").read_text())
-    assert rec["status"] == "failed"  # rank 0 recorded it (its peer vanished mid-collective)
-    assert json.loads((run / "checkpoints" / "latest.json").read_text())["epoch"] == 1
+    # Rank 0 recorded it (its peer vanished mid-collective). The messages say what happened if not.
+    assert rec["status"] == "failed", (rec["status"], rec.get("error"), out[-3000:])
+    latest = json.loads((run / "checkpoints" / "latest.json").read_text())
+    assert latest["epoch"] == 1, (latest, out[-3000:])
     log = (run / "train.log").read_text()
-    assert "[rank 1]" not in log and "rank 0 of 2" in log  # only rank 0 logs into the run folder
+    assert "[rank 1]" not in log and "rank 0 of 2" in log, log[-3000:]  # only rank 0 logs into the run folder
 
     proc = subprocess.run([*args, "resume=true"], cwd=tmp_path, env=_env(), capture_output=True, text=True,
                           timeout=300)
