@@ -120,11 +120,11 @@ class Voxelizer(nn.Module):
         lin = torch.where(inside, lin, sentinel)
 
         first = first_point_of_cell(lin, sentinel)                        # (N,)
-        vid, num_vox, vox_upto = _first_seen_ids(first)                   # (N,)
+        vid, num_vox, vox_before = _first_seen_ids(first)                 # (N,)
         if num_vox == 0:
             return self._empty(pts, batch_size, num_feat)
         frame_ends = None if batch_size == 1 else torch.cumsum(sizes, 0)
-        vid, kept = self._cap(vid, num_vox, vox_upto, frame_ends, cap_v)
+        vid, kept = self._cap(vid, num_vox, vox_before, frame_ends, cap_v)
         features, num_points, at = _fill_voxels(pts, vid, kept, self.max_points_per_voxel)
 
         # A voxel's cell is its first point's: gathers, not int64 divisions of the linear index.
@@ -136,7 +136,7 @@ class Voxelizer(nn.Module):
         coords[:, 3] = cx.index_select(0, at)
         return Voxels(features, num_points, coords, batch_size, self.grid_shape)
 
-    def _cap(self, vid: Tensor, num_vox: int, vox_upto: Tensor, frame_ends: Tensor | None,
+    def _cap(self, vid: Tensor, num_vox: int, vox_before: Tensor, frame_ends: Tensor | None,
              cap_v: int) -> tuple[Tensor, int]:
         """Keep each frame's first ``cap_v`` voxels: renumber the kept ones 0..kept-1 (still
         first-seen, frames in order) and send the rest, and the outside sentinel, to ``kept``."""
@@ -144,10 +144,9 @@ class Voxelizer(nn.Module):
             self._count_caps(torch.tensor([num_vox]), cap_v)
             kept = min(num_vox, cap_v)
             return (vid.clamp(max=kept) if kept < num_vox else vid), kept
-        # Frames come in order, so a frame's voxels are a run of ids: count them at frame ends
-        # (``frame_ends`` (B,) exclusive; position e counts the voxels first seen before e).
-        before = torch.cat([vox_upto.new_zeros(1), vox_upto[:-1]])
-        upto = before.index_select(0, frame_ends).long()
+        # Frames come in order, so a frame's voxels are a run of ids: count them at the frames'
+        # (exclusive) ends.
+        upto = vox_before.index_select(0, frame_ends).long()
         frame_counts = torch.diff(upto, prepend=upto.new_zeros(1))
         self._count_caps(frame_counts, cap_v)
         if int(frame_counts.max()) <= cap_v:
@@ -241,15 +240,14 @@ def _first_seen_ids(first: Tensor) -> tuple[Tensor, int, Tensor]:
     """Number the cells in first-seen order. ``first`` (N,) from :func:`first_point_of_cell`.
 
     Returns ``vid`` (N,) int32, each point's voxel id (``num_vox`` for dropped points),
-    ``num_vox``, and ``upto`` (N + 1,) int32, voxels first seen at or before each point.
+    ``num_vox``, and ``before`` (N + 1,) int32, the voxels first seen before each position.
     """
     n = len(first)
     is_first = torch.empty(n + 1, dtype=torch.bool, device=first.device)
     torch.eq(first, torch.arange(n, dtype=first.dtype, device=first.device), out=is_first[:n])
     is_first[n] = True                           # index n: the sentinel voxel, numbered last
-    upto = torch.cumsum(is_first, 0, dtype=torch.int32)
-    num_vox = int(upto[n]) - 1
-    return upto.index_select(0, first) - 1, num_vox, upto
+    before = torch.cumsum(is_first, 0, dtype=torch.int32) - is_first.int()
+    return before.index_select(0, first), int(before[n]), before
 
 
 def _fill_voxels(pts: Tensor, vid: Tensor, kept: int, cap_p: int) -> tuple[Tensor, Tensor, Tensor]:
