@@ -35,7 +35,6 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 
-
 @dataclass(frozen=True)
 class DistContext:
     """Where this process stands in the job."""
@@ -148,8 +147,8 @@ class _SumOverRanks(torch.autograd.Function):
 
     Written here instead of ``torch.distributed.nn.functional.all_reduce`` (deprecated in torch
     2.x): with that one, one of two gloo workers aborted at exit ("terminate called without an
-    active exception") in 4-5 of 30 runs of ``tests/test_distributed_syncbn.py``'s job here
-    (torch 2.13, CPU), and in none of 60 runs with this one.
+    active exception") in 5 of 30 runs of ``pytest tests/test_distributed_syncbn.py`` here
+    (torch 2.13, CPU); with this one, in none of 30.
     """
 
     @staticmethod
