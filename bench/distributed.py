@@ -147,8 +147,8 @@ class _SumOverRanks(torch.autograd.Function):
 
     Written here instead of ``torch.distributed.nn.functional.all_reduce`` (deprecated in torch
     2.x): with that one, one of two gloo workers aborted at exit ("terminate called without an
-    active exception") in 5 of 30 runs of ``pytest tests/test_distributed_syncbn.py`` here
-    (torch 2.13, CPU); with this one, in none of 30.
+    active exception") in 4 of 30 runs of ``pytest tests/test_distributed_syncbn.py`` here
+    (torch 2.13, CPU); with this one, in none of 30 (``results/flaky_tests/``).
     """
 
     @staticmethod
