@@ -2,8 +2,9 @@
 
 For each detector in ``models`` (default PointPillars and Pillar-Bin, CPU-sized): take its
 checkpoint (``checkpoints.<model>=PATH``, or ``random`` for untrained weights) or train it on
-the ugv_leader set with the loop (``python -m bench.train model=<m> dataset=ugv_leader
-train=<preset>``, reused when a completed run of the same name exists); simulate the straight
+the ugv_leader set with the loop (:func:`bench.api.train`, as ``python -m bench.train
+model=<m> dataset=ugv_leader train=<preset>`` would, reused when a completed run of the same name
+exists); simulate the straight
 and the curved leader-follower sequences (cached by config and seed); run detector -> pose
 extraction -> CTRV filter -> controller over every frame; write
 
@@ -28,9 +29,9 @@ Examples::
 """
 from __future__ import annotations
 
+import json
 import logging
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -43,16 +44,22 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 
+from bench import api
+from bench.configs import CONFIG_DIR
+from bench.data.kitti import read_points
 from bench.io_atomic import atomic_write_json, atomic_write_text
+from bench.loop import checkpoint as ckpt
+from bench.loop.engine import resolve_device
+from bench.loop.metrics import git_info
 from bench.pose import plots as P
 from bench.pose.extract import ExtractConfig, check_tau
 from bench.pose.filter import FilterConfig
 from bench.pose.run import StudyConfig, run_sequence
 from bench.pose.sequences import SequenceConfig, ensure_sequence
 from bench.pose.tables import pose_tables, to_markdown, write_pose_tables
+from models.build import build_detector, compose_model
 
 log = logging.getLogger("bench.pose_study")
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 
 def study_config(cfg: DictConfig) -> StudyConfig:
@@ -91,103 +98,37 @@ def model_names(cfg: DictConfig) -> list[str]:
     return names
 
 
-def compose_model(name: str) -> DictConfig:
-    """``configs/model/<name>.yaml`` composed inside the running app (same search path)."""
-    from hydra import compose
-
-    return compose(config_name=None, overrides=[f"+model={name}"]).model
-
-
-def _git_commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).resolve().parents[1]).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
-def _device(name: str) -> str:
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"device={name} but CUDA is not available here")
-    return name
-
-
-def _checkpoint_file(path: Path) -> Path:
-    """A .pt file, or a training run dir / its checkpoints dir resolved through latest.json."""
-    import json
-
-    if path.is_file():
-        return path
-    for d in (path / "checkpoints", path):
-        pointer = d / "latest.json"
-        if pointer.is_file():
-            return d / json.loads(pointer.read_text())["file"]
-    raise FileNotFoundError(f"checkpoint {path}: neither a file nor a run dir with checkpoints/latest.json")
-
-
-def train_run_name(model_name: str, cfg: DictConfig) -> str:
-    """The loop's run name for our training command: ``<model>_<dataset>_s<seed>__<overrides>``
-    (its ``run_name`` default, with Hydra's sorted ``override_dirname`` of the overrides that are
-    not identity keys)."""
-    import re
-
-    extra = sorted([f"train={cfg.train.preset}", *[str(o) for o in cfg.train.overrides]])
-    return f"{model_name}_{cfg.dataset.name}_s{cfg.seed}__" + re.sub(r"[^A-Za-z0-9=,._+-]", ".", ",".join(extra))
-
-
-def train_run(cfg: DictConfig, model: str, model_name: str, dataset_choice: str) -> Path:
-    """Train ``model`` with the loop in a subprocess (its own Hydra app); returns the checkpoint.
-    A completed run of the same name is reused unless ``train.retrain``."""
-    import json
-
-    from bench.pose.dataset import ensure_generated
-
-    results = Path(to_absolute_path(str(cfg.results_dir)))
-    run_dir = results / "runs" / train_run_name(model_name, cfg)
-    mfile = run_dir / "metrics.json"
-    if not cfg.train.retrain and mfile.is_file() and json.loads(mfile.read_text()).get("status") == "completed":
-        log.info("reusing completed training run %s", run_dir)
-        return _checkpoint_file(run_dir)
-    ensure_generated(cfg.dataset)
-    cmd = [sys.executable, "-m", "bench.train", f"model={model}", f"dataset={dataset_choice}",
-           f"train={cfg.train.preset}", f"seed={cfg.seed}", f"results_dir={results}",
-           f"data_dir={Path(to_absolute_path(str(cfg.data_dir)))}", f"device={cfg.device}",
-           *[str(o) for o in cfg.train.overrides]]
-    log.info("training: %s", shlex.join(cmd))
-    proc = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1])
-    if proc.returncode != 0:
-        raise RuntimeError(f"training {model} failed (exit {proc.returncode}); see {run_dir}; "
-                           f"command: {shlex.join(cmd)}")
-    return _checkpoint_file(run_dir)
+def train_run(cfg: DictConfig, model: str, dataset_choice: str) -> Path:
+    """Train ``model`` on the study's dataset with the loop (:func:`bench.api.train`, the run
+    folder and name ``python -m bench.train`` would give); returns its checkpoint. A completed
+    run of the same name is reused unless ``train.retrain``."""
+    overrides = [f"model={model}", f"dataset={dataset_choice}", f"train={cfg.train.preset}", f"seed={cfg.seed}",
+                 f"results_dir={Path(to_absolute_path(str(cfg.results_dir)))}",
+                 f"data_dir={Path(to_absolute_path(str(cfg.data_dir)))}", f"device={cfg.device}",
+                 *[str(o) for o in cfg.train.overrides]]
+    run = api.train(overrides, reuse_completed=not cfg.train.retrain)
+    if run.status != "completed" or run.checkpoint is None:
+        raise RuntimeError(f"training {model} ended {run.status}; see {run.run_dir}/metrics.json")
+    return run.checkpoint
 
 
 def load_detector(cfg: DictConfig, model: str, dataset_choice: str, device: str) -> tuple[torch.nn.Module, str]:
-    from models.build import build_detector
-
+    """The study's detector: untrained (``checkpoints.<model>=random``), a given checkpoint or run
+    folder, or trained here (:func:`train_run`)."""
     torch.manual_seed(int(cfg.seed))
-    model_cfg = compose_model(model)
-    det = build_detector(model_cfg)
+    det = build_detector(compose_model(model))
     source = (cfg.checkpoints or {}).get(model)
     if source == "random":
         where = "random (untrained weights, seed %d)" % cfg.seed
     else:
-        if source:
-            ckpt = _checkpoint_file(Path(to_absolute_path(str(source))))
-        else:
-            ckpt = train_run(cfg, model, str(model_cfg.name), dataset_choice)
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        det.load_state_dict(state["model"] if "model" in state else state)
-        where = str(ckpt)
+        path = Path(to_absolute_path(str(source))) if source else train_run(cfg, model, dataset_choice)
+        where = ckpt.load_weights(det, path)
     return det.to(device).eval(), where
 
 
 def _training_summary(checkpoint: str) -> dict[str, Any] | None:
     """The loop's record of the run a checkpoint came from: its val AP (Car, R40) and schedule."""
-    import json
-
-    p = Path(checkpoint)
+    p = Path(checkpoint.split(" (")[0])
     mfile = next((d / "metrics.json" for d in (p.parent.parent, p.parent) if (d / "metrics.json").is_file()), None)
     if mfile is None:
         return None
@@ -213,13 +154,11 @@ def _predictor(det: torch.nn.Module, device: str):
 
 def study_model(cfg: DictConfig, model: str, dataset_choice: str, sequences: list, scfg: StudyConfig,
                 device: str, out_dir: Path) -> dict[str, Any]:
-    from bench.data.kitti import read_points
-
     results = Path(to_absolute_path(str(cfg.results_dir)))
     run_dir = results / "runs" / f"pose_{model}_s{cfg.seed}"
     record: dict[str, Any] = {"schema": "pose_metrics/1", "status": "failed", "model": model, "seed": int(cfg.seed),
                               "sequence_seed": int(cfg.sequences.seed), "device": device,
-                              "git_commit": _git_commit(), "config": OmegaConf.to_container(cfg, resolve=True)}
+                              "git_commit": git_info()["commit"], "config": OmegaConf.to_container(cfg, resolve=True)}
     try:
         det, where = load_detector(cfg, model, dataset_choice, device)
         record["checkpoint"] = where
@@ -290,7 +229,7 @@ def write_readme(out_dir: Path, cfg: DictConfig, records: list[dict[str, Any]], 
     atomic_write_text(out_dir / "README.md", "\n".join(lines))
 
 
-@hydra.main(config_path="../configs", config_name="pose_study", version_base="1.3")
+@hydra.main(config_path="configs", config_name="pose_study", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     t0 = time.time()
     scfg = study_config(cfg)                # bad tau / filter model: fail before any work
@@ -298,7 +237,7 @@ def main(cfg: DictConfig) -> None:
     seq_cfgs = sequence_configs(cfg)
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
-    device = _device(str(cfg.device))
+    device = resolve_device(str(cfg.device))
     dataset_choice = HydraConfig.get().runtime.choices.get("dataset", "ugv_leader")
     out_dir = Path(to_absolute_path(str(cfg.out_dir)))
     cache = Path(to_absolute_path(str(cfg.sequences.cache_dir)))

@@ -7,6 +7,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from bench.configs import compose
 from models.detector import Detector
 
 
@@ -33,11 +34,4 @@ def build_detector(model_cfg: DictConfig | dict[str, Any]) -> Detector:
 
 def compose_model(name: str, overrides: list[str] | None = None) -> DictConfig:
     """Compose ``configs/model/<name>.yaml`` (with ``model/head=...`` style overrides) -> its ``model`` node."""
-    from pathlib import Path
-
-    from hydra import compose, initialize_config_dir
-
-    config_dir = str(Path(__file__).resolve().parents[1] / "configs")
-    with initialize_config_dir(config_dir=config_dir, version_base="1.3"):
-        cfg = compose(config_name=None, overrides=[f"+model={name}", *(overrides or [])])
-    return cfg.model
+    return compose(None, [f"+model={name}", *(overrides or [])]).model

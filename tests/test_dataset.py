@@ -265,7 +265,7 @@ def test_missing_root_without_generate(tmp_path):
 def test_incomplete_root_lists_what_is_missing(tmp_path):
     (tmp_path / "half" / "training" / "velodyne").mkdir(parents=True)
     with pytest.raises(DatasetNotFoundError, match=r"lacks ImageSets/train\.txt, ImageSets/val\.txt, training/calib/"):
-        ensure_dataset(_cfg(tmp_path / "half", generate={"num_frames": 2}))
+        ensure_dataset(_cfg(tmp_path / "half", generate={"_target_": "bench.synth.generate", "num_frames": 2}))
 
 
 def test_generation_is_atomic(tmp_path, monkeypatch):
@@ -281,12 +281,12 @@ def test_generation_is_atomic(tmp_path, monkeypatch):
     monkeypatch.setattr(bench.synth, "generate", fake_generate)
     root = tmp_path / "data" / "synth_x"
     with pytest.raises(KeyboardInterrupt):
-        ensure_dataset(_cfg(root, generate={"num_frames": 3, "fail": True}))
+        ensure_dataset(_cfg(root, generate={"_target_": "bench.synth.generate", "num_frames": 3, "fail": True}))
     assert not root.exists() and [n for n in os.listdir(root.parent) if ".tmp" in n] == []
-    assert ensure_dataset(_cfg(root, generate={"num_frames": 3})) == root
+    assert ensure_dataset(_cfg(root, generate={"_target_": "bench.synth.generate", "num_frames": 3})) == root
     assert calls[-1].parent == root.parent and calls[-1] != root
     assert sorted(n for n in os.listdir(root.parent) if not n.endswith(".lock")) == ["synth_x"]
-    assert ensure_dataset(_cfg(root, generate={"num_frames": 3})) == root and len(calls) == 2  # cached
+    assert ensure_dataset(_cfg(root, generate={"_target_": "bench.synth.generate", "num_frames": 3})) == root and len(calls) == 2  # cached
 
 
 def test_build_dataset_from_hydra_config_generates_synth(tmp_path):

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from bench.distributed import DistContext
 from bench.loop.engine import EpochSampler
-from bench.train import per_rank_batch
+from bench.loop.run import per_rank_batch
 
 
 @given(n=st.integers(1, 60), world=st.integers(2, 4), per_rank=st.integers(1, 4), epoch=st.integers(0, 3))

@@ -1,6 +1,6 @@
 """DDP training: two gloo processes holding half of each global batch train the same weights as
 one process holding all of it (same seed, sync BN, gradient clipping on), through the loop's own
-``bench.train.train``; and the sampler split that makes this possible.
+``bench.loop.run.fit``; and the sampler split that makes this possible.
 
 Both runs are in float64. In float32 the two runs sum the same terms in different orders (BN
 statistics over one frame per rank, then all-reduced; DDP's averaged gradient buckets), and this
@@ -64,7 +64,7 @@ def _train64(cfg, ckpt_dir: Path, ctx=None) -> dict[str, torch.Tensor]:
     from bench import distributed as D
     from bench.loop import engine, seeding
     from bench.loop.signals import StopRequest
-    from bench.train import train
+    from bench.loop.run import fit
 
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
@@ -75,7 +75,7 @@ def _train64(cfg, ckpt_dir: Path, ctx=None) -> dict[str, torch.Tensor]:
     if ctx is not None and ctx.distributed:
         model = D.sync_batchnorm(model, "cpu")
     stop = StopRequest()
-    block = train(cfg, model, ds, "cpu", ckpt_dir, "key", D.AgreedStop(stop, ctx) if ctx else stop, ctx)
+    block = fit(cfg, model, ds, "cpu", ckpt_dir, "key", D.AgreedStop(stop, ctx) if ctx else stop, ctx)
     state = D.revert_sync_batchnorm(model).state_dict()
     return {"state": {k: v.clone() for k, v in state.items()}, "history": block["loss_history"],
             "iterations": block["iterations"]}

@@ -9,7 +9,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from bench import leaderboard as lb
+from bench.loop import leaderboard as lb
 from fixtures.fixture_runs import write_fixture_runs
 
 REPO = Path(__file__).resolve().parents[1]
@@ -89,7 +89,7 @@ def test_cli_names_missing_results_dir(tmp_path: Path) -> None:
 def test_runs_recorded_before_a_neutral_key_group_with_later_ones():
     """A run whose resolved config lacks eval.bf16_stages (recorded before the key existed) and
     one that has it at fp32 are one configuration: the key is recomputed from the config."""
-    from bench.leaderboard import group_runs
+    from bench.loop.leaderboard import group_runs
     from bench.loop.config import config_group_key
     from fixtures.fixture_runs import completed
 

@@ -101,11 +101,11 @@ def test_the_data_layer_reads_the_training_set(tmp_path):
 def test_dataset_config_generates_through_its_target(tmp_path):
     from omegaconf import OmegaConf
 
-    from bench.pose.dataset import ensure_generated
+    from bench.data.default import ensure_dataset
 
     cfg = OmegaConf.create({"root": str(tmp_path / "ugv"), "generate": {
         "_target_": "bench.pose.sequences.generate_training_set", "num_frames": 2, "seed": 0, "progress": False}})
-    root = ensure_generated(cfg)
+    root = ensure_dataset(cfg)
     assert (root / "ImageSets" / "train.txt").is_file() and (root / "training" / "velodyne" / "000001.bin").is_file()
-    assert [p.name for p in tmp_path.iterdir()] == ["ugv"]          # no temporary folder left behind
-    assert ensure_generated(cfg) == root                             # found, not regenerated
+    assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]  # no temporary folder left behind
+    assert ensure_dataset(cfg) == root                             # found, not regenerated

@@ -73,7 +73,7 @@ def test_multirun_trains_every_detector_and_records_the_failing_job(multirun) ->
 
 
 def test_leaderboard_of_the_multirun_lists_the_failed_job_apart(multirun) -> None:
-    from bench import leaderboard as lb
+    from bench.loop import leaderboard as lb
 
     _, results, _ = multirun
     board = lb.build(results)

@@ -16,6 +16,8 @@ import uuid
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
+from hydra.utils import call
+
 from bench.data.kitti import split_folder
 
 
@@ -112,20 +114,16 @@ def _to_plain(node: Any) -> Mapping[str, Any]:
 def _generate_atomically(root: Path, generate: dict[str, Any]) -> None:
     """Run the generator into ``.<root>.tmp-*`` beside ``root`` and rename it onto ``root``.
 
-    The generator is ``generate['_target_']`` when the block names one (called with
-    ``out_dir=`` and the block's other keys, through Hydra), else :func:`bench.synth.generate`.
+    The generator is ``generate['_target_']`` (e.g. ``bench.synth.generate``), called through
+    Hydra with ``out_dir=`` and the block's other keys: the data layer names no generator itself.
     """
+    if "_target_" not in generate:
+        raise KeyError(f"dataset.generate for {root} names no generator: add "
+                       f"`_target_: bench.synth.generate` (or another function taking out_dir=) to the block")
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = root.parent / f".{root.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
-        if "_target_" in generate:
-            from hydra.utils import call
-
-            call(generate, out_dir=str(tmp))
-        else:
-            from bench.synth import generate as synth_generate
-
-            synth_generate(out_dir=tmp, **generate)
+        call(generate, out_dir=str(tmp))
         try:
             os.rename(tmp, root)
         except OSError:

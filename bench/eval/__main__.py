@@ -1,6 +1,6 @@
 """``python -m bench.eval gt_dir=LABEL_DIR pred_dir=PRED_DIR [out=FILE.json] [split=FILE]`` (Hydra app),
 or ``python -m bench.eval checkpoint=RUN/checkpoints/epoch_NNN.pt [precision=bf16]`` to predict and
-score a trained checkpoint's val split (:mod:`bench.eval.from_checkpoint`).
+score a trained checkpoint's val split (:func:`bench.api.evaluate_checkpoint`).
 
 Primary config: ``configs/eval.yaml`` (``relaxed=true``, ``bootstrap=0``, ``classes=[Car]`` ...).
 Prints the devkit-style table (and the 95% intervals) and, with ``out=``, writes the JSON of
@@ -14,19 +14,19 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-CONFIG_DIR = str(Path(__file__).resolve().parents[2] / "configs")
+from bench.configs import CONFIG_DIR
 
+from bench.api import evaluate_checkpoint
+from bench.eval.kitti_ap import format_intervals, format_table
+from bench.eval.label_files import evaluate_dirs
+from bench.io_atomic import atomic_write_json
 
 def _abs(p) -> Path | None:
     return None if p is None else Path(hydra.utils.to_absolute_path(str(p)))
 
 
-@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="eval")
+@hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="eval")
 def main(cfg: DictConfig) -> None:
-    from bench.eval.kitti_ap import format_intervals, format_table
-    from bench.eval.label_files import evaluate_dirs
-    from bench.io_atomic import atomic_write_json
-
     if cfg.checkpoint is not None:
         return _checkpoint(cfg)
     if cfg.gt_dir is None or cfg.pred_dir is None:
@@ -44,9 +44,6 @@ def main(cfg: DictConfig) -> None:
 
 
 def _checkpoint(cfg: DictConfig) -> None:
-    from bench.eval.from_checkpoint import evaluate_checkpoint
-    from bench.eval.kitti_ap import format_table
-
     rec = evaluate_checkpoint(_abs(cfg.checkpoint), precision=str(cfg.precision), out_dir=_abs(cfg.out_dir),
                               max_frames=cfg.max_frames, device=str(cfg.device),
                               bf16_stages=tuple(cfg.bf16_stages))

@@ -24,6 +24,7 @@ from typing import Any
 import torch
 
 from bench.io_atomic import atomic_torch_save, atomic_write_json
+from models.pointpillars import load_openpcdet
 
 log = logging.getLogger(__name__)
 
@@ -98,3 +99,31 @@ def model_state_dict(obj: Any) -> dict[str, torch.Tensor]:
         return obj
     raise ValueError("not a checkpoint: expected a dict with 'model' (bench.train), 'model_state' "
                      "(OpenPCDet) or a plain state dict")
+
+
+def resolve(path: str | Path) -> Path:
+    """The checkpoint file ``path`` names: a ``.pt`` file itself, or a run folder (or its
+    ``checkpoints/``) through its ``latest.json``."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    for d in (path / "checkpoints", path):
+        found = latest(d) if (d / "latest.json").is_file() else None
+        if found is not None:
+            return found
+    raise FileNotFoundError(f"checkpoint {path}: neither a file nor a run folder with checkpoints/latest.json")
+
+
+def load_weights(model: torch.nn.Module, path: str | Path) -> str:
+    """Load the weights of checkpoint ``path`` (see :func:`resolve`) into ``model`` strictly.
+
+    OpenPCDet checkpoints (``model_state``) of PointPillars go through
+    :func:`models.pointpillars.load_openpcdet`'s key mapping. Returns a description of the source.
+    """
+    file = resolve(path)
+    obj = torch.load(file, map_location="cpu", weights_only=False)
+    if isinstance(obj, dict) and "model_state" in obj:
+        model.load_state_dict(load_openpcdet(obj).state_dict())
+        return f"{file} (OpenPCDet)"
+    model.load_state_dict(model_state_dict(obj), strict=True)
+    return str(file)

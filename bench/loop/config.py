@@ -16,7 +16,11 @@ from typing import Any, Iterable, Sequence
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 # Keys that identify a run but not its configuration: seeds of one configuration share a group.
-NON_CONFIG_KEYS = ("seed", "run_name", "results_dir", "data_dir", "resume", "device", "threads")
+# The one list: the leaderboard's grouping and the run name (configs/train.yaml's
+# override_dirname.exclude_keys, through the ``run_name_excluded`` resolver) read it.
+IDENTITY_KEYS = ("seed", "run_name", "results_dir", "data_dir", "resume", "device", "threads")
+# Left out of the run name's suffix as well: already in its prefix, or changing no result.
+RUN_NAME_EXCLUDED = IDENTITY_KEYS + ("model", "dataset", "experiment", "dist.timeout_s")
 
 
 def register_resolvers() -> None:
@@ -25,6 +29,8 @@ def register_resolvers() -> None:
     'auto' resolved to cpu or cuda, for folder names."""
     if not OmegaConf.has_resolver("device_kind"):  # 'auto' -> what it will be on this machine
         OmegaConf.register_new_resolver("device_kind", _device_kind)
+    if not OmegaConf.has_resolver("run_name_excluded"):
+        OmegaConf.register_new_resolver("run_name_excluded", lambda: list(RUN_NAME_EXCLUDED))
     if not OmegaConf.has_resolver("run_suffix"):
         OmegaConf.register_new_resolver(
             "run_suffix", lambda s: "" if not s else "__" + re.sub(r"[^A-Za-z0-9=,._+-]", ".", str(s)))
@@ -43,7 +49,7 @@ def config_group_key(config: dict[str, Any]) -> str:
 
     Runs with equal keys differ only in seed: the leaderboard averages over them.
     """
-    pruned = {k: v for k, v in config.items() if k not in NON_CONFIG_KEYS}
+    pruned = {k: v for k, v in config.items() if k not in IDENTITY_KEYS}
     dataset = dict(pruned.get("dataset") or {})
     dataset.pop("root", None)  # where the data lives is not what it is (name + generate say that)
     pruned["dataset"] = dataset
@@ -65,7 +71,7 @@ def config_group_key(config: dict[str, Any]) -> str:
 
 def group_label(model: str, dataset: str, overrides: Iterable[str]) -> str:
     """Human label of a configuration: model, dataset and the overrides other than identity keys."""
-    extra = [o for o in overrides if o.split("=", 1)[0].lstrip("+~") not in NON_CONFIG_KEYS + ("model", "dataset")]
+    extra = [o for o in overrides if o.split("=", 1)[0].lstrip("+~") not in IDENTITY_KEYS + ("model", "dataset")]
     return " ".join([f"{model}@{dataset}", *sorted(extra)])
 
 

@@ -18,16 +18,25 @@ import shutil
 from pathlib import Path
 from typing import Any, Sequence
 
+from omegaconf import DictConfig
+
 import numpy as np
 import pandas as pd
 import torch
 
+from bench import distributed as D
+from bench.loop import checkpoint as ckpt
+from bench.loop import engine, plots
+from bench.loop.memory import PeakMemory
+from bench.loop.signals import Interrupted, StopRequest
+from bench.loop.timing import measure_speed
+from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 from models.types import Detections
 
 log = logging.getLogger(__name__)
 
 
-def fov_mask(objs: Any, image_size: Sequence[int]) -> np.ndarray:
+def boxes_in_image(objs: Any, image_size: Sequence[int]) -> np.ndarray:
     """(K,) bool: rows of a prediction KittiObjects whose centre is in front of the camera
     (depth > 0) and whose 2D box, clipped to the image (width, height), has area."""
     if len(objs) == 0:
@@ -54,14 +63,11 @@ def to_kitti_predictions(frames: Sequence[tuple[str, Any, torch.Tensor]], datase
         gts.append(dataset.ground_truth(i))
         objs = detections_to_kitti(pred.detections, class_names, dataset.calib(i), tuple(image_size))
         if fov_only and len(objs):
-            keep = fov_mask(objs, image_size)
+            keep = boxes_in_image(objs, image_size)
             dropped += int((~keep).sum())
             objs = select(objs, keep)
         preds.append(objs)
     return gts, preds, dropped
-
-
-_fov_mask = fov_mask  # the name bench.pose.run imports
 
 
 def write_predictions(out_dir: Path, frame_ids: Sequence[str], preds: Sequence[Any]) -> Path:
@@ -133,3 +139,81 @@ def evaluate_frames(frames: Sequence[tuple[str, Any, torch.Tensor]], dataset: An
         pr = {}
     return {"ap": ap, "recall": recall_block(df, recall_ks, recall_ious), "val_frames": len(frames),
             "fov_dropped_detections": dropped, "pr_curves": pr}
+
+
+def _predictor(model: torch.nn.Module, precision: str, bf16_stages: Sequence[str]) -> torch.nn.Module:
+    """What the val split is predicted with: the model itself in fp32, models.inference's fast
+    path under bf16 autocast for ``eval.precision=bf16`` (AP of the deployed low-precision form)."""
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"eval.precision={precision!r}: valid choices are fp32, bf16")
+    if precision == "fp32":
+        return model
+    return InferenceDetector(model, precision=precision, bf16_stages=bf16_stages)
+
+
+def _speed_runner(model: torch.nn.Module, predictor: torch.nn.Module, fast_path: bool) -> torch.nn.Module:
+    """The deployed form of ``model`` that speed is measured on: the bf16 ``predictor`` itself
+    (already the fast path), else models.inference's fp32 fast path (BN folded, channels-last)
+    when asked and available, else the model itself."""
+    if not fast_path:
+        return model
+    if predictor is not model:
+        return predictor
+    try:
+        return InferenceDetector(model, precision="fp32")
+    except Exception as e:  # noqa: BLE001 - timing the plain model is still a valid measurement
+        log.warning("inference fast path unavailable for %s (%s: %s); timing the plain model",
+                    type(model).__name__, type(e).__name__, e)
+        return model
+
+
+def evaluate_detector(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, run_dir: Path,
+                      stop: StopRequest | None = None, ctx: D.DistContext | None = None) -> dict[str, Any] | None:
+    """The one evaluation of a detector: predict the val split, score it (:func:`evaluate_frames`),
+    time the detector, draw the plots. The loop, ``bench.eval checkpoint=...`` and the API use it.
+
+    Returns the metrics.json blocks
+    ``ap``, ``recall``, ``val_frames``, ``memory.inference``, ``speed`` and the artifacts.
+
+    Under torchrun each rank predicts its share of the (first ``eval.max_frames``) val frames;
+    the predictions are gathered by frame so each is scored once, in dataset order, and the main
+    rank alone scores, times, plots and writes (the others return None).
+    """
+    ctx = ctx or D.DistContext(device=device)
+    e = cfg.eval
+    precision = str(e.get("precision", "fp32"))
+    predictor = _predictor(model, precision, tuple(e.get("bf16_stages", DEFAULT_BF16_STAGES)))
+    loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
+                                epoch=0, rank=ctx.rank, world_size=ctx.world_size,
+                                limit=e.max_frames if ctx.distributed else None)
+    with PeakMemory(device) as mem:
+        frames = engine.predict_dataset(predictor, loader, device, progress=cfg.train.progress and ctx.is_main,
+                                        max_frames=None if ctx.distributed else e.max_frames, stop=stop)
+    if ctx.distributed:  # each frame once (the shards' padding repeats some), in dataset order
+        order = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
+        frames = D.gather_by_key(frames, key=lambda f: order[f[0]], ctx=ctx)
+    if stop is not None and stop.requested:  # the weights are in the last checkpoint: resume re-evaluates
+        raise Interrupted(stop.signum or 2, str(ckpt.latest(run_dir / "checkpoints")))
+    if not ctx.is_main:
+        return None
+    result = evaluate_frames(frames, val_ds, list(cfg.dataset.class_names), run_dir, image_size=e.image_size,
+                             fov_only=e.fov_only, bootstrap=e.bootstrap, seed=cfg.seed, relaxed=e.relaxed,
+                             recall_ks=e.recall_ks, recall_ious=e.recall_ious)
+    clouds = [val_ds[i].points.to(device) for i in range(min(e.speed.frames, len(val_ds)))]
+    speed = measure_speed(_speed_runner(model, predictor, e.speed.fast_path), clouds, device, warmup=e.speed.warmup,
+                          iterations=e.speed.iterations, precision=precision,
+                          params=sum(p.numel() for p in model.parameters()))
+    artifacts = {"predictions": "predictions/", "recall_csv": "recall.csv", "recall_png": "recall.png", "bev": []}
+    index = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
+    for fid, pred, gt in frames[: e.bev_frames]:
+        png = plots.bev_picture(run_dir / "bev" / f"{fid}.png", val_ds[index[fid]].points, gt, pred.detections.boxes,
+                                pred.detections.scores, list(cfg.model.point_cloud_range),
+                                title=f"{cfg.model.name} - val frame {fid} (green: ground truth, red: detections)")
+        artifacts["bev"].append(str(png.relative_to(run_dir)))
+    for metric in ("3d", "bev"):
+        title = f"{cfg.model.name}: {metric.upper()} precision-recall (devkit's interpolated curve, val split)"
+        if plots.pr_curves(run_dir / f"pr_{metric}.png", result["pr_curves"], metric, title=title):
+            artifacts[f"pr_{metric}"] = f"pr_{metric}.png"
+    return {"ap": result["ap"], "recall": result["recall"], "val_frames": result["val_frames"],
+            "fov_dropped_detections": result["fov_dropped_detections"], "inference_memory": mem.as_dict(),
+            "speed": speed, "artifacts": artifacts}

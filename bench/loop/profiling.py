@@ -1,6 +1,4 @@
-"""``python -m bench.profile model=NAME [checkpoint=PATH] [points=FILE.bin] [device=cpu|cuda] [precision=fp32|bf16]``
-
-Memory and speed of a detector without training: random weights (seeded) or a checkpoint,
+"""Memory and speed of a detector without training (``python -m bench.profile``, :func:`bench.api.profile`): random weights (seeded) or a checkpoint,
 synthetic frames (simulated with :mod:`bench.synth`, hdl64) or real ``.bin`` clouds. Writes
 ``<results_dir>/profile/<run_name>/profile.json`` (atomically)::
 
@@ -16,23 +14,24 @@ bf16 autocast).
 from __future__ import annotations
 
 import logging
-import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-import hydra
 import torch
+from hydra.utils import to_absolute_path
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from bench.data.kitti import read_points
 from bench.io_atomic import atomic_write_json
 from bench.loop import engine, metrics, seeding
-from bench.loop.checkpoint import model_state_dict
-from bench.loop.config import register_resolvers
+from bench.loop.checkpoint import load_weights
 from bench.loop.memory import PeakMemory
 from bench.loop.timing import count_parameters, measure_speed
+from bench.synth.generate import simulate_frame
+from bench.synth.sensors import get_sensor
+from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 
 log = logging.getLogger("bench.profile")
-register_resolvers()
 
 
 def load_clouds(points: str | Sequence[str] | None, synthetic: DictConfig | dict,
@@ -42,11 +41,7 @@ def load_clouds(points: str | Sequence[str] | None, synthetic: DictConfig | dict
     Real files are read with :func:`bench.data.kitti.read_points` (errors name the file); no
     cropping is applied (the voxelizer drops what is out of range, as in deployment).
     """
-    from hydra.utils import to_absolute_path
-
     if points:
-        from bench.data.kitti import read_points
-
         paths = [points] if isinstance(points, str) else list(points)
         clouds = []
         for p in paths:
@@ -55,33 +50,10 @@ def load_clouds(points: str | Sequence[str] | None, synthetic: DictConfig | dict
                 raise FileNotFoundError(f"points={p}: {path} does not exist (give a KITTI velodyne .bin)")
             clouds.append(torch.from_numpy(read_points(path)))
         return clouds, "files: " + ", ".join(map(str, paths))
-    from bench.synth.generate import simulate_frame
-    from bench.synth.sensors import get_sensor
-
     sensor = get_sensor(str(synthetic["sensor"]))
     clouds = [torch.from_numpy(simulate_frame(i, sensor, seed=int(synthetic["seed"])).scan.points[:, :4].copy())
               for i in range(int(synthetic["frames"]))]
     return clouds, f"synthetic: bench.synth {synthetic['sensor']} seed {synthetic['seed']}"
-
-
-def load_weights(model: torch.nn.Module, checkpoint: str) -> str:
-    """Load ``checkpoint`` into ``model`` strictly; OpenPCDet checkpoints of PointPillars go
-    through ``models.pointpillars.load_openpcdet``'s key mapping."""
-    from hydra.utils import to_absolute_path
-
-    path = Path(to_absolute_path(checkpoint))
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint={checkpoint}: {path} does not exist")
-    obj = torch.load(path, map_location="cpu", weights_only=False)
-    if isinstance(obj, dict) and "model_state" in obj:
-        from models.pointpillars import load_openpcdet
-
-        loaded = load_openpcdet(obj)
-        model.load_state_dict(loaded.state_dict())
-        return f"{path} (OpenPCDet)"
-    result = model.load_state_dict(model_state_dict(obj), strict=True)
-    del result
-    return str(path)
 
 
 def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
@@ -93,7 +65,7 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
         torch.set_num_threads(int(cfg.threads))
     seeding.seed_everything(int(cfg.seed))
     model = engine.build_detector(cfg.model)
-    source_ckpt = load_weights(model, str(cfg.checkpoint)) if cfg.checkpoint else "random weights (seed %d)" % cfg.seed
+    source_ckpt = load_weights(model, to_absolute_path(str(cfg.checkpoint))) if cfg.checkpoint else "random weights (seed %d)" % cfg.seed
     model = model.to(device).eval()
     params = count_parameters(model)
     points = OmegaConf.to_container(cfg.points) if isinstance(cfg.points, ListConfig) else cfg.points
@@ -101,8 +73,6 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     clouds = [c.to(device) for c in clouds]
     runner: torch.nn.Module = model
     if cfg.fast_path or cfg.precision != "fp32":
-        from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
-
         runner = InferenceDetector(model, precision=cfg.precision,
                                    bf16_stages=tuple(cfg.get("bf16_stages", DEFAULT_BF16_STAGES)))
     with PeakMemory(device) as mem:
@@ -116,32 +86,3 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
               "memory": {"inference": mem.as_dict()}, "speed": speed}
     atomic_write_json(out_dir / "profile.json", record)
     return record
-
-
-@hydra.main(version_base="1.3", config_path="../configs", config_name="profile")
-def main(cfg: DictConfig) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
-    out_dir = Path(HydraConfig.get().runtime.output_dir)
-    rec = profile(cfg, out_dir)
-    s = rec["speed"]
-    stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stages_ms"].items())
-    print(f"{rec['model']} on {s['device_name']} ({rec['precision']}): median {s['latency_ms']['median']:.1f} ms, "
-          f"p90 {s['latency_ms']['p90']:.1f} ms, {s['fps']:.1f} FPS; stages (ms): {stages}; "
-          f"{s['params'] / 1e6:.2f} M params, {s['flops_per_frame'] / 1e9:.1f} GFLOP/frame; "
-          f"peak RSS {rec['memory']['inference']['cpu_rss_peak_mb']:.0f} MiB -> {out_dir / 'profile.json'}")
-
-
-def cli() -> None:
-    from bench.loop.config import check_overrides
-    from bench.train import CONFIG_DIR
-
-    problem = check_overrides(str(CONFIG_DIR), "profile", sys.argv[1:])
-    if problem:
-        print(f"Error in the command line: {problem}", file=sys.stderr)
-        sys.exit(2)
-    main()
-
-
-if __name__ == "__main__":
-    cli()

@@ -1,60 +1,44 @@
-"""``python -m bench.train``: train a detector, evaluate it on the val split, record the run.
+"""One run of the loop: build, train (or resume), evaluate, and keep ``metrics.json`` current.
 
-With no arguments it trains ``model=pointpillars_cpu`` on the embedded synthetic dataset
-(``dataset=synth``, generated on first use) with the CPU schedule (``train=cpu``), evaluates,
-writes ``results/runs/<run_name>/`` and prints the run's leaderboard row. Examples::
-
-    python -m bench.train                                   # the default main job
-    python -m bench.train train=smoke dataset=synth_tiny    # a seconds-long smoke run
-    python -m bench.train model=pillarbin_cpu seed=1 resume=true
-    python -m bench.train -m model=pointpillars_cpu,pillarbin_cpu,second_lite_cpu seed=0,1,2
-    python -m bench.train -m experiment=pillarbin_ablation hydra/launcher=parallel
-    torchrun --standalone --nproc_per_node=2 -m bench.train train=smoke dataset=synth_tiny dist.sync_bn=true
-
-Under torchrun (DDP: gloo on CPU, NCCL on CUDA) ``train.batch_size`` is the global batch, split
-evenly over the ranks; rank 0 alone logs, checkpoints and writes results; val frames are split
-over the ranks and gathered so each is scored once (see :mod:`bench.distributed`).
-
-Everything a run writes lies in ``<results_dir>/runs/<run_name>/`` (Hydra's own ``.hydra/`` and
-log included; with ``-m`` Hydra also writes ``<results_dir>/runs/multirun.yaml``)::
+:func:`train_and_evaluate` is what ``python -m bench.train`` and :func:`bench.api.train` run.
+Everything a run writes lies in its run folder::
 
     metrics.json       the run's record (schema: bench.loop.metrics)
     checkpoints/       epoch_NNN.pt (+ interrupt.pt), latest.json
     predictions/       val-split detections in KITTI label_2 format with score
     recall.csv, recall.png, pr_<metric>.png, bev/<frame>.png
 
-Bad input: an unknown group option or key fails at start listing the valid ones; a missing
-dataset names the path and the command that generates it; a NaN/inf loss stops the run naming
-the iteration (the last good checkpoint stays); SIGINT/SIGTERM checkpoint and exit (code 130 /
-143) with status "interrupted", and ``resume=true`` continues it to the same result as an
+Under torchrun (DDP: gloo on CPU, NCCL on CUDA) ``train.batch_size`` is the global batch, split
+evenly over the ranks; rank 0 alone logs, checkpoints and writes results; val frames are split
+over the ranks and gathered so each is scored once (see :mod:`bench.distributed`).
+
+Bad input: a missing dataset names the path and the command that generates it; a NaN/inf loss
+stops the run naming the iteration (the last good checkpoint stays); SIGINT/SIGTERM checkpoint
+and exit with status "interrupted", and ``resume=true`` continues it to the same result as an
 uninterrupted run on CPU.
 """
 from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import shutil
 import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
-import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
 from bench import distributed as D
 from bench.loop import checkpoint as ckpt
 from bench.loop import engine, metrics, seeding
-from bench.loop.config import check_overrides, config_group_key, group_label, register_resolvers
+from bench.loop.config import config_group_key, group_label
+from bench.loop.evaluate import evaluate_detector
 from bench.loop.memory import PeakMemory
 from bench.loop.signals import Interrupted, StopRequest
 
 log = logging.getLogger("bench.train")
-
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
-register_resolvers()
 
 # Files and folders a fresh (non-resumed) run clears from a previous run of the same name.
 _RUN_ARTIFACTS = ("metrics.json", "checkpoints", "predictions", "bev", "recall.csv", "recall.png",
@@ -86,8 +70,8 @@ def per_rank_batch(batch_size: int, ctx: D.DistContext) -> int:
     return batch_size // ctx.world_size
 
 
-def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckpt_dir: Path,
-          config_key: str, stop: StopRequest, ctx: D.DistContext | None = None) -> dict[str, Any]:
+def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckpt_dir: Path,
+        config_key: str, stop: StopRequest, ctx: D.DistContext | None = None) -> dict[str, Any]:
     """The training phase: epochs of :func:`engine.train_one_epoch` with a checkpoint after each.
 
     Resumes from ``ckpt_dir`` when ``cfg.resume`` and a checkpoint exist. Returns the ``train``
@@ -193,93 +177,8 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
             "skipped_frames": skipped}
 
 
-def _predictor(model: torch.nn.Module, precision: str, bf16_stages: Sequence[str]) -> torch.nn.Module:
-    """What the val split is predicted with: the model itself in fp32, models.inference's fast
-    path under bf16 autocast for ``eval.precision=bf16`` (AP of the deployed low-precision form)."""
-    if precision not in ("fp32", "bf16"):
-        raise ValueError(f"eval.precision={precision!r}: valid choices are fp32, bf16")
-    if precision == "fp32":
-        return model
-    from models.inference import InferenceDetector
-
-    return InferenceDetector(model, precision=precision, bf16_stages=bf16_stages)
-
-
-def _speed_runner(model: torch.nn.Module, predictor: torch.nn.Module, fast_path: bool) -> torch.nn.Module:
-    """The deployed form of ``model`` that speed is measured on: the bf16 ``predictor`` itself
-    (already the fast path), else models.inference's fp32 fast path (BN folded, channels-last)
-    when asked and available, else the model itself."""
-    if not fast_path:
-        return model
-    if predictor is not model:
-        return predictor
-    try:
-        from models.inference import InferenceDetector
-
-        return InferenceDetector(model, precision="fp32")
-    except Exception as e:  # noqa: BLE001 - timing the plain model is still a valid measurement
-        log.warning("inference fast path unavailable for %s (%s: %s); timing the plain model",
-                    type(model).__name__, type(e).__name__, e)
-        return model
-
-
-def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, run_dir: Path,
-             stop: StopRequest | None = None, ctx: D.DistContext | None = None) -> dict[str, Any] | None:
-    """Predict the val split, score it, time the detector; returns the metrics.json blocks
-    ``ap``, ``recall``, ``val_frames``, ``memory.inference``, ``speed`` and the artifacts.
-
-    Under torchrun each rank predicts its share of the (first ``eval.max_frames``) val frames;
-    the predictions are gathered by frame so each is scored once, in dataset order, and the main
-    rank alone scores, times, plots and writes (the others return None).
-    """
-    ctx = ctx or D.DistContext(device=device)
-    from bench.loop import plots
-    from bench.loop.evaluate import evaluate_frames
-    from bench.loop.timing import measure_speed
-
-    e = cfg.eval
-    precision = str(e.get("precision", "fp32"))
-    from models.inference import DEFAULT_BF16_STAGES
-
-    predictor = _predictor(model, precision, tuple(e.get("bf16_stages", DEFAULT_BF16_STAGES)))
-    loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
-                                epoch=0, rank=ctx.rank, world_size=ctx.world_size,
-                                limit=e.max_frames if ctx.distributed else None)
-    with PeakMemory(device) as mem:
-        frames = engine.predict_dataset(predictor, loader, device, progress=cfg.train.progress and ctx.is_main,
-                                        max_frames=None if ctx.distributed else e.max_frames, stop=stop)
-    if ctx.distributed:  # each frame once (the shards' padding repeats some), in dataset order
-        order = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
-        frames = D.gather_by_key(frames, key=lambda f: order[f[0]], ctx=ctx)
-    if stop is not None and stop.requested:  # the weights are in the last checkpoint: resume re-evaluates
-        raise Interrupted(stop.signum or 2, str(ckpt.latest(run_dir / "checkpoints")))
-    if not ctx.is_main:
-        return None
-    result = evaluate_frames(frames, val_ds, list(cfg.dataset.class_names), run_dir, image_size=e.image_size,
-                             fov_only=e.fov_only, bootstrap=e.bootstrap, seed=cfg.seed, relaxed=e.relaxed,
-                             recall_ks=e.recall_ks, recall_ious=e.recall_ious)
-    clouds = [val_ds[i].points.to(device) for i in range(min(e.speed.frames, len(val_ds)))]
-    speed = measure_speed(_speed_runner(model, predictor, e.speed.fast_path), clouds, device, warmup=e.speed.warmup,
-                          iterations=e.speed.iterations, precision=precision,
-                          params=sum(p.numel() for p in model.parameters()))
-    artifacts = {"predictions": "predictions/", "recall_csv": "recall.csv", "recall_png": "recall.png", "bev": []}
-    index = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
-    for fid, pred, gt in frames[: e.bev_frames]:
-        png = plots.bev_picture(run_dir / "bev" / f"{fid}.png", val_ds[index[fid]].points, gt, pred.detections.boxes,
-                                pred.detections.scores, list(cfg.model.point_cloud_range),
-                                title=f"{cfg.model.name} - val frame {fid} (green: ground truth, red: detections)")
-        artifacts["bev"].append(str(png.relative_to(run_dir)))
-    for metric in ("3d", "bev"):
-        title = f"{cfg.model.name}: {metric.upper()} precision-recall (devkit's interpolated curve, val split)"
-        if plots.pr_curves(run_dir / f"pr_{metric}.png", result["pr_curves"], metric, title=title):
-            artifacts[f"pr_{metric}"] = f"pr_{metric}.png"
-    return {"ap": result["ap"], "recall": result["recall"], "val_frames": result["val_frames"],
-            "fov_dropped_detections": result["fov_dropped_detections"], "inference_memory": mem.as_dict(),
-            "speed": speed, "artifacts": artifacts}
-
-
 def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = (),
-                       experiment: str | None = None) -> dict[str, Any]:
+                       experiment: str | None = None, command: Sequence[str] | None = None) -> dict[str, Any]:
     """One run: build, train (or resume), evaluate, and keep ``run_dir/metrics.json`` current.
 
     Returns the final metrics record. Re-raises any failure after recording it as ``failed``
@@ -298,10 +197,7 @@ def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] 
             _clear_previous(run_dir)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     key = config_group_key(resolved)
-    command = ["python", "-m", "bench.train", *sys.argv[1:]]
-    if ctx.distributed:
-        command = ["torchrun", f"--nproc_per_node={os.environ.get('LOCAL_WORLD_SIZE', ctx.world_size)}",
-                   "-m", "bench.train", *sys.argv[1:]]
+    command = list(command) if command is not None else ["python", "-m", "bench.train", *overrides]
     record = metrics.new_record(
         run_name=cfg.run_name, run_dir=str(run_dir), command=command,
         overrides=list(overrides), group=group_label(cfg.model.name, cfg.dataset.name, overrides), config_key=key,
@@ -326,11 +222,11 @@ def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] 
             model = D.sync_batchnorm(model, device)
         model = model.to(device)
         with PeakMemory(device) as train_mem:
-            record["train"] = train(cfg, model, train_ds, device, run_dir / "checkpoints", key, stop, ctx)
+            record["train"] = fit(cfg, model, train_ds, device, run_dir / "checkpoints", key, stop, ctx)
         record["memory"] = {"train": train_mem.as_dict(), "inference": None}
         write()
         model = D.revert_sync_batchnorm(model)  # evaluation and timing use the plain layers
-        ev = evaluate(cfg, model, val_ds, device, run_dir, stop, ctx)
+        ev = evaluate_detector(cfg, model, val_ds, device, run_dir, stop, ctx)
         if ev is not None:
             record["memory"]["inference"] = ev.pop("inference_memory")
             record.update(ev)
@@ -369,63 +265,3 @@ def _build_datasets(cfg: DictConfig, ctx: D.DistContext) -> tuple[Any, Any]:
     return build()
 
 
-@hydra.main(version_base="1.3", config_path="../configs", config_name="train")
-def main(cfg: DictConfig) -> str:
-    from hydra.core.hydra_config import HydraConfig
-
-    hc = HydraConfig.get()
-    run_dir = Path(hc.runtime.output_dir)
-    rank = D.env_rank()
-    if rank > 0:
-        _quiet_non_main_rank(rank)
-    try:
-        record = train_and_evaluate(cfg, run_dir, overrides=list(hc.overrides.task),
-                                    experiment=hc.runtime.choices.get("experiment"))
-    except Interrupted as e:
-        log.warning("%s", e)
-        sys.exit(128 + e.signum)
-    if rank == 0:
-        from bench.leaderboard import run_row_markdown
-
-        print(run_row_markdown(record))
-    return record["status"]
-
-
-def _quiet_non_main_rank(rank: int) -> None:
-    """Ranks other than 0 log warnings and errors only, to the console, marked with their rank
-    (torchrun interleaves the ranks' output), and never into the run folder's log file."""
-    root = logging.getLogger()
-    for h in list(root.handlers):
-        if isinstance(h, logging.FileHandler):
-            root.removeHandler(h)
-            h.close()
-    for h in root.handlers:
-        h.setFormatter(logging.Formatter(f"[rank {rank}][%(name)s][%(levelname)s] - %(message)s"))
-    root.setLevel(logging.WARNING)
-
-
-def _non_main_overrides() -> list[str]:
-    """Hydra overrides for a torchrun rank > 0: no ``.hydra/`` copy of the config and no log file
-    in the run folder (rank 0 writes both); the run folder path itself stays the same, since every
-    rank reads its checkpoints on ``resume=true``."""
-    if "RANK" not in os.environ or int(os.environ["RANK"]) == 0:
-        return []
-    return ["hydra.output_subdir=null", "hydra/job_logging=stdout"]
-
-
-def cli(argv: Sequence[str] | None = None) -> None:
-    """Entry point: check plain keys first (listing valid ones), then hand over to Hydra."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    problem = check_overrides(str(CONFIG_DIR), "train", argv)
-    if problem:
-        print(f"Error in the command line: {problem}", file=sys.stderr)
-        sys.exit(2)
-    sys.argv[1:] = argv + _non_main_overrides()
-    main()
-
-
-if __name__ == "__main__":
-    from torch.distributed.elastic.multiprocessing.errors import record as _elastic_record
-
-    # Under torchrun, an uncaught error's traceback goes into the agent's failure summary.
-    _elastic_record(cli)()

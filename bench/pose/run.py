@@ -81,7 +81,7 @@ def _ap_per_tau(gt: list, preds: list[Detections], class_names: Sequence[str], t
     except ImportError as err:  # the eval package is another helper's; say so, do not fake it
         return {t: {"bev": None, "3d": None} for t in taus}, f"bench.eval.kitti_ap unavailable: {err}"
     from bench.data.kitti import detections_to_kitti, select
-    from bench.loop.evaluate import _fov_mask  # the loop's camera-FOV rule, so APs compare
+    from bench.loop.evaluate import boxes_in_image  # the loop's camera-FOV rule, so APs compare
     from bench.synth.camera import IMAGE_SIZE, kitti_calib
 
     calib = kitti_calib()
@@ -93,7 +93,7 @@ def _ap_per_tau(gt: list, preds: list[Detections], class_names: Sequence[str], t
             objs = detections_to_kitti(Detections(d.boxes[k], d.scores[k], d.labels[k]), class_names,
                                        calib, IMAGE_SIZE)
             # labels cover the camera's view only: detections outside it are dropped, as the loop does
-            pred.append(select(objs, _fov_mask(objs, IMAGE_SIZE)) if len(objs) else objs)
+            pred.append(select(objs, boxes_in_image(objs, IMAGE_SIZE)) if len(objs) else objs)
         res = evaluate(gt, pred, classes=(vehicle,), bootstrap=0)
         cls = res[vehicle]
         out[tau] = {"bev": cls["bev"]["R40"]["moderate"], "3d": cls["3d"]["R40"]["moderate"]}

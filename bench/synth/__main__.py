@@ -11,10 +11,10 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-CONFIG_DIR = str(Path(__file__).resolve().parents[2] / "configs")
+from bench.configs import CONFIG_DIR
 
 
-@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="synth")
+@hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="synth")
 def main(cfg: DictConfig) -> None:
     from bench.synth.generate import generate
 

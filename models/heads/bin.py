@@ -44,7 +44,7 @@ from torch import Tensor, nn
 
 from models.heads.bin_coder import BinCoder, decode_size, encode_size
 from models.heads.losses import sigmoid_focal_loss, weighted_smooth_l1
-from models.pillarbin import KITTI_SIZE_TEMPLATES, templates_tensor
+from models.heads.size_templates import KITTI_SIZE_TEMPLATES, templates_tensor
 from models.types import BEVGrid, Detections
 
 

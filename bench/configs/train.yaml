@@ -56,5 +56,4 @@ hydra:
       override_dirname:
         kv_sep: "="
         item_sep: ","
-        exclude_keys: [seed, model, dataset, experiment, results_dir, data_dir, run_name, resume, device, threads,
-                       dist.timeout_s]
+        exclude_keys: ${run_name_excluded:}   # bench.loop.config.RUN_NAME_EXCLUDED

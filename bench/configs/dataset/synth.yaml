@@ -4,6 +4,7 @@ name: synth_hdl64
 root: ${data_dir}/synth_hdl64_n${.generate.num_frames}_s${.generate.seed}
 # Keyword arguments of bench.synth.generate(out_dir=root, ...); remove the block to never generate.
 generate:
+  _target_: bench.synth.generate
   num_frames: 800
   sensor: hdl64
   seed: 0
