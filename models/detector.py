@@ -7,28 +7,13 @@ reader can see what flows where and the profiler can time each stage on its own.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable, Sequence
 
 import torch
 from torch import Tensor, nn
 
+from models.heads.base import DenseHead
 from models.types import BEVGrid, Detections, FramePredictions, Voxels
-
-
-class DenseHead(Protocol):
-    """What the detector needs from a head (anchor, center or bin based).
-
-    A head is built by the detector as ``head_factory(in_channels=..., grid=..., class_names=...)``
-    so that what follows from the backbone is derived, never configured twice.
-    """
-
-    def __call__(self, features: Tensor) -> Any: ...  # (B, C, H, W) -> head-specific NamedTuple
-
-    def loss(self, output: Any, gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
-        """Losses of a batch; key ``'loss'`` holds the total to back-propagate."""
-
-    def decode(self, output: Any, top_k: int) -> list[Detections]:
-        """The ``top_k`` best-scored candidate boxes of each frame, before NMS."""
 
 
 class Detector(nn.Module):

@@ -190,7 +190,7 @@ def test_perfect_regression_has_zero_loc_loss():
     head = make_head()
     gen = torch.Generator().manual_seed(5)
     boxes, labels = random_boxes(4, gen)
-    lab, reg = head.targets([boxes], [labels])
+    lab, reg = head.assign_targets([boxes], [labels])
     H, W, A = GRID.height, GRID.width, 6
     box_map = reg.view(1, H, W, A * 7).permute(0, 3, 1, 2)
     cls_map = torch.zeros(1, A * 3, H, W)

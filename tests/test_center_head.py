@@ -99,7 +99,7 @@ def _perfect_output(head: CenterHead, frames) -> CenterHeadOutput:
     heat = torch.zeros(B, 3, H, W)
     codes = torch.zeros(B, 8, H, W)
     for b, (boxes, labels) in enumerate(frames):
-        h, r, c, code = head.frame_targets(boxes, labels)
+        h, r, c, code = head.assign_frame(boxes, labels)
         heat[b] = h
         codes[b, :, r, c] = code.T
     logits = torch.logit(heat.clamp(1e-6, 1 - 1e-6))
@@ -130,7 +130,7 @@ def test_targets_decode_to_their_ground_truth():
 def test_out_of_grid_centres_get_no_target():
     head = make_head()
     boxes = torch.tensor([[5.0, 0.0, -1.0, 3.9, 1.6, 1.5, 0.0], [-3.0, 0.0, -1.0, 3.9, 1.6, 1.5, 0.0]])
-    heat, row, col, code = head.frame_targets(boxes, torch.tensor([0, 0]))
+    heat, row, col, code = head.assign_frame(boxes, torch.tensor([0, 0]))
     assert len(row) == 1 and int((heat == 1).sum()) == 1
 
 

@@ -15,33 +15,10 @@ from typing import Any, Iterable, Sequence
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-# Keys that identify a run but not its configuration: seeds of one configuration share a group.
-# The one list: the leaderboard's grouping and the run name (configs/train.yaml's
-# override_dirname.exclude_keys, through the ``run_name_excluded`` resolver) read it.
-IDENTITY_KEYS = ("seed", "run_name", "results_dir", "data_dir", "resume", "device", "threads")
-# Left out of the run name's suffix as well: already in its prefix, or changing no result.
-RUN_NAME_EXCLUDED = IDENTITY_KEYS + ("model", "dataset", "experiment", "dist.timeout_s")
+from bench.configs import IDENTITY_KEYS, RUN_NAME_EXCLUDED, register_resolvers
 
-
-def register_resolvers() -> None:
-    """``${run_suffix:${hydra:job.override_dirname}}``: '' or ``__<overrides>`` with '/' made '.'
-    (``model/head=center`` would otherwise nest directories); ``${device_kind:${device}}``:
-    'auto' resolved to cpu or cuda, for folder names."""
-    if not OmegaConf.has_resolver("device_kind"):  # 'auto' -> what it will be on this machine
-        OmegaConf.register_new_resolver("device_kind", _device_kind)
-    if not OmegaConf.has_resolver("run_name_excluded"):
-        OmegaConf.register_new_resolver("run_name_excluded", lambda: list(RUN_NAME_EXCLUDED))
-    if not OmegaConf.has_resolver("run_suffix"):
-        OmegaConf.register_new_resolver(
-            "run_suffix", lambda s: "" if not s else "__" + re.sub(r"[^A-Za-z0-9=,._+-]", ".", str(s)))
-
-
-def _device_kind(name: str) -> str:
-    if name != "auto":
-        return str(name).replace(":", "")
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
+__all__ = ["IDENTITY_KEYS", "RUN_NAME_EXCLUDED", "register_resolvers", "config_group_key", "group_label",
+           "check_overrides", "explain_unknown_key"]
 
 
 def config_group_key(config: dict[str, Any]) -> str:

@@ -22,7 +22,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bench.geometry.boxes import limit_period
-from models.heads.anchor_targets import IOU_FUNCTIONS, AnchorSpec, assign_targets, generate_anchors
+from models.heads import anchor_targets
+from models.heads.anchor_targets import IOU_FUNCTIONS, AnchorSpec, generate_anchors
+from models.heads.base import DenseHead
 from models.heads.coders import ResidualCoder, add_sin_difference, apply_direction, direction_target
 from models.heads.losses import sigmoid_focal_loss, weighted_cross_entropy, weighted_smooth_l1
 from models.types import BEVGrid, Detections
@@ -40,7 +42,15 @@ class AnchorHeadOutput(NamedTuple):
     dir: Tensor | None
 
 
-class AnchorHead(nn.Module):
+class AnchorTargets(NamedTuple):
+    """Targets of a batch: ``labels`` (B, N) (-1 ignored, 0 background, c + 1 class c) and
+    ``reg_targets`` (B, N, code_size) residuals, N = H * W * A anchors."""
+
+    labels: Tensor
+    reg_targets: Tensor
+
+
+class AnchorHead(DenseHead):
     """Per-class anchors, BEV-IoU assignment, residual coder, direction classifier.
 
     Args:
@@ -64,10 +74,9 @@ class AnchorHead(nn.Module):
                  num_dir_bins: int = 2, cls_weight: float = 1.0, loc_weight: float = 2.0, dir_weight: float = 0.2,
                  code_weights: Sequence[float] | None = None, focal_alpha: float = 0.25, focal_gamma: float = 2.0,
                  smooth_l1_beta: float = 1.0 / 9.0, encode_angle_by_sincos: bool = False) -> None:
-        super().__init__()
+        super().__init__(grid, class_names)
         if iou not in IOU_FUNCTIONS:
             raise ValueError(f"anchor head: iou={iou!r}, expected one of {sorted(IOU_FUNCTIONS)}")
-        self.grid, self.class_names, self.num_class = grid, list(class_names), len(class_names)
         self.specs = self._select_specs(anchors, self.class_names)
         self.coder = ResidualCoder(encode_angle_by_sincos)
         self.iou_fn = IOU_FUNCTIONS[iou]
@@ -112,9 +121,7 @@ class AnchorHead(nn.Module):
 
     def forward(self, features: Tensor) -> AnchorHeadOutput:
         """(B, C_in, H, W) BEV features -> raw maps (see :class:`AnchorHeadOutput`)."""
-        if features.shape[-2:] != (self.grid.height, self.grid.width):
-            raise ValueError(f"anchor head: feature map {tuple(features.shape[-2:])} does not match its grid "
-                             f"(H={self.grid.height}, W={self.grid.width})")
+        self.check_grid(features)
         dir_map = self.conv_dir_cls(features) if self.conv_dir_cls is not None else None
         return AnchorHeadOutput(self.conv_cls(features), self.conv_box(features), dir_map)
 
@@ -135,12 +142,14 @@ class AnchorHead(nn.Module):
         dir_map = dir_map.view(B, -1, self.num_dir_bins) if dir_map is not None else None
         return cls, box, dir_map
 
-    def targets(self, gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
-        """Assign every frame: labels (B, N) (-1 / 0 / c + 1) and residual targets (B, N, code_size)."""
-        per_frame = [assign_targets(self.anchors, self.anchor_class, self.matched, self.unmatched,
+    @torch.no_grad()
+    def assign_targets(self, gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor],
+                       device: torch.device | None = None) -> AnchorTargets:
+        """Assign every frame's anchors (:func:`models.heads.anchor_targets.assign_targets`)."""
+        per_frame = [anchor_targets.assign_targets(self.anchors, self.anchor_class, self.matched, self.unmatched,
                                     b.to(self.anchors), l.to(self.anchors.device).long(), self.coder, self.iou_fn)
                      for b, l in zip(gt_boxes, gt_labels)]
-        return torch.stack([t.labels for t in per_frame]), torch.stack([t.reg_targets for t in per_frame])
+        return AnchorTargets(torch.stack([t.labels for t in per_frame]), torch.stack([t.reg_targets for t in per_frame]))
 
     def loss(self, output: AnchorHeadOutput, gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
         """Focal + smooth-L1 (+ direction) losses of a batch, OpenPCDet's normalisation.
@@ -149,7 +158,7 @@ class AnchorHead(nn.Module):
         'num_pos' (mean positive anchors a frame, for logging).
         """
         cls, box, dir_logits = self._flat(output)
-        labels, reg_targets = self.targets(gt_boxes, gt_labels)
+        labels, reg_targets = self.assign_targets(gt_boxes, gt_labels)
         B = cls.shape[0]
         pos = labels > 0
         pos_norm = pos.sum(1, keepdim=True).to(cls.dtype).clamp(min=1.0)       # (B, 1)

@@ -42,6 +42,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models.heads.base import DenseHead
 from models.heads.bin_coder import BinCoder, decode_size, encode_size
 from models.heads.losses import sigmoid_focal_loss, weighted_smooth_l1
 from models.heads.size_templates import KITTI_SIZE_TEMPLATES, templates_tensor
@@ -102,7 +103,7 @@ class BinTargets(NamedTuple):
 _DEFAULT_LOSS_WEIGHTS = {"cls": 1.0, "bin": 1.0, "res": 1.0, "z": 1.0, "size": 1.0}
 
 
-class BinHead(nn.Module):
+class BinHead(DenseHead):
     """Bin-based dense head; see the module docstring for the method.
 
     Args:
@@ -127,9 +128,7 @@ class BinHead(nn.Module):
                  size_templates: Mapping[str, Sequence[Sequence[float]]] | None = None,
                  loss_weights: Mapping[str, float] | None = None, focal_alpha: float = 0.25,
                  focal_gamma: float = 2.0, smooth_l1_beta: float = 1.0 / 9.0, prior_prob: float = 0.01) -> None:
-        super().__init__()
-        self.grid = grid
-        self.class_names = list(class_names)
+        super().__init__(grid, class_names)
         self.coder = BinCoder(float(bin_width), float(search_range), float(bin_yaw))
         if 2 * self.coder.search_range < max(grid.cell_x, grid.cell_y):
             # Below half a cell some object centres would have no foreground cell at all.
@@ -168,6 +167,7 @@ class BinHead(nn.Module):
 
     def forward(self, features: Tensor) -> BinHeadOutput:
         """(B, in_channels, H, W) BEV features -> :class:`BinHeadOutput`."""
+        self.check_grid(features)
         return BinHeadOutput(*torch.split(self.conv(features), self.split_sizes, dim=1))
 
     # --- targets -------------------------------------------------------------------------

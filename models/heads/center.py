@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models.heads.base import DenseHead
 from models.heads.coders import CenterCoder
 from models.heads.losses import centernet_focal_loss, masked_l1
 from models.types import BEVGrid, Detections
@@ -105,7 +106,18 @@ def _branch(channels: int, out_channels: int, num_conv: int, head_bias: float | 
     return seq
 
 
-class CenterHead(nn.Module):
+class CenterTargets(NamedTuple):
+    """Targets of a batch: ``heatmap`` (B, C, H, W) Gaussians, and for the M objects inside the
+    grid their ``frame``, ``row``, ``col`` (M,) and regression ``code`` (M, 8)."""
+
+    heatmap: Tensor
+    frame: Tensor
+    row: Tensor
+    col: Tensor
+    code: Tensor
+
+
+class CenterHead(DenseHead):
     """CenterPoint head with one shared set of per-class heatmaps.
 
     Args:
@@ -120,8 +132,7 @@ class CenterHead(nn.Module):
     def __init__(self, in_channels: int, grid: BEVGrid, class_names: Sequence[str], shared_channels: int = 64,
                  num_conv: int = 2, gaussian_overlap: float = 0.1, min_radius: int = 2, cls_weight: float = 1.0,
                  loc_weight: float = 2.0, code_weights: Sequence[float] | None = None, peak_kernel: int = 3) -> None:
-        super().__init__()
-        self.grid, self.class_names, self.num_class = grid, list(class_names), len(class_names)
+        super().__init__(grid, class_names)
         self.coder = CenterCoder(grid)
         self.gaussian_overlap, self.min_radius = gaussian_overlap, min_radius
         self.cls_weight, self.loc_weight = cls_weight, loc_weight
@@ -141,13 +152,11 @@ class CenterHead(nn.Module):
 
     def forward(self, features: Tensor) -> CenterHeadOutput:
         """(B, C_in, H, W) -> :class:`CenterHeadOutput`."""
-        if features.shape[-2:] != (self.grid.height, self.grid.width):
-            raise ValueError(f"center head: feature map {tuple(features.shape[-2:])} does not match its grid "
-                             f"(H={self.grid.height}, W={self.grid.width})")
+        self.check_grid(features)
         x = self.shared_conv(features)
         return CenterHeadOutput(self.hm(x), *(getattr(self, n)(x) for n, _ in _BRANCHES))
 
-    def frame_targets(self, boxes: Tensor, labels: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def assign_frame(self, boxes: Tensor, labels: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Targets of one frame.
 
         Boxes whose centre lies outside the grid get no target (OpenPCDet clamps them to the
@@ -165,20 +174,25 @@ class CenterHead(nn.Module):
         heat = draw_heatmaps(self.num_class, g.height, g.width, row, col, lab, radius)
         return heat, row, col, code
 
+    @torch.no_grad()
+    def assign_targets(self, gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor],
+                       device: torch.device) -> CenterTargets:
+        """Every frame's targets (:meth:`assign_frame`; a loop over frames, not boxes), stacked."""
+        heats, rows, cols, codes, frames = [], [], [], [], []
+        for b, (boxes, labels) in enumerate(zip(gt_boxes, gt_labels)):
+            h, r, c, code = self.assign_frame(boxes.to(device, torch.float32), labels.to(device).long())
+            heats.append(h), rows.append(r), cols.append(c), codes.append(code)
+            frames.append(torch.full_like(r, b))
+        return CenterTargets(torch.stack(heats), torch.cat(frames), torch.cat(rows), torch.cat(cols),
+                             torch.cat(codes))
+
     def loss(self, output: CenterHeadOutput, gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
         """'loss' = cls_weight * focal(heatmap) + loc_weight * sum_k w_k L1_k; also 'loss_hm',
         'loss_loc' and 'num_pos' (objects a frame)."""
         B = output.heatmap.shape[0]
-        dev = output.heatmap.device
-        heats, rows, cols, codes, frames = [], [], [], [], []
-        for b, (boxes, labels) in enumerate(zip(gt_boxes, gt_labels)):
-            h, r, c, code = self.frame_targets(boxes.to(dev, torch.float32), labels.to(dev).long())
-            heats.append(h), rows.append(r), cols.append(c), codes.append(code)
-            frames.append(torch.full_like(r, b))
-        heat = torch.stack(heats)
+        heat, f, r, c, code = self.assign_targets(gt_boxes, gt_labels, output.heatmap.device)
         prob = torch.sigmoid(output.heatmap).clamp(1e-4, 1 - 1e-4)
         loss_hm = centernet_focal_loss(prob, heat) * self.cls_weight
-        f, r, c, code = torch.cat(frames), torch.cat(rows), torch.cat(cols), torch.cat(codes)
         pred = output.codes()[f, :, r, c]                                          # (M, 8)
         per_code = masked_l1(pred, code, code.shape[0])
         loss_loc = (per_code * per_code.new_tensor(self.code_weights)).sum() * self.loc_weight
