@@ -25,7 +25,8 @@ class Detector(nn.Module):
         encoder: :class:`Voxels` -> (B, C_enc, H, W) BEV features; exposes ``out_channels``
             and ``grid`` (a :class:`BEVGrid` of its output).
         backbone: (B, C_enc, H, W) -> (B, C_bb, H / s, W / s); exposes ``in_channels``,
-            ``out_channels`` and ``stride`` s.
+            ``out_channels`` and ``stride`` s. A factory (Hydra ``_partial_``) is built with
+            ``in_channels=encoder.out_channels``, so the width is derived, not configured twice.
         head: a factory (Hydra ``_partial_``) returning a :class:`DenseHead`.
         postprocess: candidates -> :class:`FramePredictions`.
 
@@ -37,9 +38,11 @@ class Detector(nn.Module):
     """
 
     def __init__(self, class_names: Sequence[str], voxelizer: nn.Module, encoder: nn.Module,
-                 backbone: nn.Module, head: Callable[..., nn.Module], postprocess: nn.Module,
-                 name: str = "detector") -> None:
+                 backbone: nn.Module | Callable[..., nn.Module], head: Callable[..., nn.Module],
+                 postprocess: nn.Module, name: str = "detector") -> None:
         super().__init__()
+        if not isinstance(backbone, nn.Module):
+            backbone = _build_backbone(backbone, encoder.out_channels)
         if encoder.out_channels != backbone.in_channels:
             raise ValueError(f"encoder.out_channels={encoder.out_channels} does not match "
                              f"backbone.in_channels={backbone.in_channels}")
@@ -78,3 +81,13 @@ class Detector(nn.Module):
     @torch.no_grad()
     def predict(self, points: Sequence[Tensor]) -> list[FramePredictions]:
         return self.postprocess(self.head.decode(self(points), self.postprocess.pre_nms_top_k))
+
+
+def _build_backbone(factory: Callable[..., nn.Module], in_channels: int) -> nn.Module:
+    """``factory(in_channels=...)``; a width the factory already holds must agree (a config that
+    still says ``in_channels`` and disagrees is an error, not silently overridden)."""
+    given = getattr(factory, "keywords", {}).get("in_channels")
+    if given is not None and int(given) != int(in_channels):
+        raise ValueError(f"encoder.out_channels={in_channels} does not match backbone.in_channels={given} "
+                         f"(leave backbone.in_channels out: the detector derives it)")
+    return factory(**({} if given is not None else {"in_channels": in_channels}))

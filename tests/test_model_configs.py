@@ -66,7 +66,9 @@ def test_head_override_and_full_configs_build():
 
 def test_incompatible_choices_fail_at_construction():
     with pytest.raises(ValueError, match="encoder.out_channels=64 does not match backbone.in_channels=32"):
-        build_detector(compose_model("pointpillars", ["model.detector.backbone.in_channels=32"]))
+        build_detector(compose_model("pointpillars", ["+model.detector.backbone.in_channels=32"]))
+    # said once: the backbone's width follows the encoder's
+    assert build_detector(compose_model("pointpillars_cpu", ["model.pfn_filters=[48]"])).backbone.in_channels == 48
     # 0.32 m pillars over 69.12 m are 216 cells: not a multiple of 16 (four stride-2 levels).
     with pytest.raises(ValueError, match=r"grid \(H=248, W=216\) is not divisible by the backbone's downsampling 16"):
         build_detector(compose_model("pointpillars_cpu", ["model.detector.backbone.layer_nums=[1,1,1,1]",

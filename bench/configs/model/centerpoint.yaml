@@ -15,7 +15,6 @@ sparse_out_kernel_z: 3
 
 detector:
   backbone:
-    in_channels: 256
     layer_nums: [5, 5]
     layer_strides: [1, 2]
     num_filters: [128, 256]

@@ -33,7 +33,7 @@ detector:
     features: ${model.pillar_features}
   backbone:
     _target_: models.backbones.rpn.RPN
-    in_channels: 64
+    _partial_: true            # built by the detector with in_channels = the encoder's out_channels
     layer_nums: [3, 5, 5]
     layer_strides: [2, 2, 2]
     num_filters: [64, 128, 256]

@@ -35,7 +35,7 @@ detector:
     out_kernel_z: ${model.sparse_out_kernel_z}
   backbone:
     _target_: models.backbones.rpn.RPN
-    in_channels: 128
+    _partial_: true            # built by the detector with in_channels = the encoder's out_channels
     layer_nums: [5, 5]
     layer_strides: [1, 2]
     num_filters: [64, 128]
