@@ -14,10 +14,6 @@ from bench.data import kitti
 from bench.data.dataset import KittiDataset
 from bench.data.types import CLASS_NAMES
 
-REPO = Path(__file__).resolve().parents[1]
-SAMPLES = REPO.parent / "shared" / "kitti_samples"
-needs_samples = pytest.mark.skipif(not (SAMPLES / "training").is_dir(),
-                                   reason=f"real KITTI frames not found at {SAMPLES} (see its README)")
 RANGE = (0, -39.68, -3, 69.12, 39.68, 1)
 
 
@@ -43,10 +39,9 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
-@needs_samples
 @pytest.mark.benchmark(group="data-read")
-def test_read_real_frame(benchmark):
-    paths = kitti.frame_paths(SAMPLES, "val", "000134", "velodyne_reduced")
+def test_read_real_frame(benchmark, kitti_root):
+    paths = kitti.frame_paths(kitti_root, "val", "000134", "velodyne_reduced")
     points, objs, calib = benchmark(_read_frame, paths)
     assert points.shape == (19097, 4) and len(objs) == 17 and calib.P2.shape == (3, 4)
 
@@ -58,10 +53,9 @@ def test_read_synth_frame(benchmark, synth_root):
     assert len(points) > 50_000 and len(objs) > 0
 
 
-@needs_samples
 @pytest.mark.benchmark(group="data-sample")
-def test_sample_real_frame(benchmark):
-    ds = KittiDataset(SAMPLES, "val", CLASS_NAMES, RANGE, velodyne_dir="velodyne_reduced")
+def test_sample_real_frame(benchmark, kitti_root):
+    ds = KittiDataset(kitti_root, "val", CLASS_NAMES, RANGE, velodyne_dir="velodyne_reduced")
     s = benchmark(ds.__getitem__, 0)
     assert s.boxes.shape == (15, 7)
 

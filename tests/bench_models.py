@@ -11,9 +11,6 @@ Under the default ``--benchmark-disable`` each body runs once as a test (shapes 
 """
 from __future__ import annotations
 
-from pathlib import Path
-
-import numpy as np
 import pytest
 import torch
 
@@ -22,15 +19,13 @@ from models.encoders import voxelize
 from models.encoders.voxelize import Voxelizer
 from models.inference import InferenceDetector
 
-REPO = Path(__file__).resolve().parents[1]
-FRAME = REPO.parent / "shared" / "kitti_samples" / "training" / "velodyne_reduced" / "000134.bin"
-needs_frame = pytest.mark.skipif(not FRAME.is_file(), reason=f"real KITTI frame not found at {FRAME} (see its README)")
 PP_RANGE = [0.0, -39.68, -3.0, 69.12, 39.68, 1.0]
 
 
-@pytest.fixture(scope="module")
-def points() -> torch.Tensor:
-    return torch.from_numpy(np.fromfile(FRAME, dtype=np.float32).reshape(-1, 4))
+@pytest.fixture
+def points(kitti_points: torch.Tensor) -> torch.Tensor:
+    """KITTI frame 000134, (N, 4) x, y, z, r (skips when the shared samples are absent)."""
+    return kitti_points
 
 
 @pytest.fixture(autouse=True)
@@ -46,7 +41,6 @@ def _fast(name: str, precision: str) -> InferenceDetector:
     return InferenceDetector(build_detector(compose_model(name)).eval(), precision)
 
 
-@needs_frame
 @pytest.mark.benchmark(group="voxelize-kitti-0.16m")
 def test_voxelize_ours(benchmark, points):
     vz = Voxelizer(PP_RANGE, [0.16, 0.16, 4.0], 32, (16000, 40000)).eval()
@@ -54,7 +48,6 @@ def test_voxelize_ours(benchmark, points):
     assert out.features.shape[1:] == (32, 4) and len(out.coords) > 5000
 
 
-@needs_frame
 @pytest.mark.benchmark(group="voxelize-kitti-0.16m")
 def test_voxelize_spconv_reference(benchmark, points):
     pv = pytest.importorskip("spconv.pytorch.utils", reason="spconv not installed")
@@ -70,7 +63,6 @@ SECOND_RANGE = [0.0, -40.0, -3.0, 70.4, 40.0, 1.0]
 SECOND_GRIDS = {"0.1x0.1x0.4": ([0.1, 0.1, 0.4], 20000), "0.05x0.05x0.1": ([0.05, 0.05, 0.1], 40000)}
 
 
-@needs_frame
 @pytest.mark.benchmark(group="voxelize-kitti-second")
 @pytest.mark.parametrize("grid, impl", [(g, i) for g in SECOND_GRIDS for i in ("ours", "spconv")]
                          + [("0.1x0.1x0.4", "ours-table")])
@@ -92,7 +84,6 @@ def test_voxelize_second_grid(benchmark, points, grid, impl, monkeypatch):
         assert v.shape[1:] == (5, 4)
 
 
-@needs_frame
 @pytest.mark.benchmark(group="forward-kitti-pointpillars", min_rounds=5, warmup=True)
 @pytest.mark.parametrize("model, precision", [("pointpillars", "fp32"), ("pointpillars", "bf16"),
                                               ("pillarbin", "fp32"), ("pillarbin", "bf16")])
@@ -103,7 +94,6 @@ def test_network_forward(benchmark, points, model, precision):
     assert out[0].shape[0] == 1 and out[0].dtype == torch.float32
 
 
-@needs_frame
 @pytest.mark.benchmark(group="forward-kitti-pointpillars", min_rounds=3)
 def test_network_forward_eager_fp32(benchmark, points):
     """The plain module (BN unfolded, NCHW weights), for comparison with the fast path."""
@@ -117,7 +107,6 @@ def test_network_forward_eager_fp32(benchmark, points):
     assert benchmark(run).cls.shape == (1, 18, 248, 216)
 
 
-@needs_frame
 @pytest.mark.benchmark(group="train-step-pointpillars_cpu-b2", min_rounds=3)
 def test_train_step_pointpillars_cpu(benchmark, points):
     torch.manual_seed(0)
@@ -136,7 +125,6 @@ def test_train_step_pointpillars_cpu(benchmark, points):
     assert torch.isfinite(benchmark(step))
 
 
-@needs_frame
 @pytest.mark.benchmark(group="voxelize-sort-kitti")
 @pytest.mark.parametrize("impl", ["radix", "torch"])
 def test_voxel_key_sort(benchmark, points, impl):

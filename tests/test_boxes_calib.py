@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,11 +12,6 @@ from hypothesis import strategies as st
 from bench.geometry.boxes import bev_corners, box_corners, limit_period, points_in_boxes, rotate_z, flip_y
 from bench.geometry.calib import (Calib, CalibError, boxes_camera_to_lidar, boxes_lidar_to_camera,
                                   boxes_to_image, observation_angle, read_calib)
-
-SAMPLES = Path(__file__).resolve().parents[1].parent / "shared" / "kitti_samples"
-CALIB_134 = SAMPLES / "training" / "calib" / "000134.txt"
-needs_samples = pytest.mark.skipif(not CALIB_134.is_file(),
-                                   reason=f"real KITTI frames not found at {SAMPLES} (see its README)")
 
 
 def _rot(rx: float, ry: float, rz: float) -> torch.Tensor:
@@ -172,9 +166,8 @@ def test_boxes_to_image_hull_and_clip():
 
 # ----------------------------------------------------------------------------- calib files
 
-@needs_samples
-def test_read_real_calib_and_text_round_trip(tmp_path):
-    calib = read_calib(CALIB_134)
+def test_read_real_calib_and_text_round_trip(tmp_path, kitti_root):
+    calib = read_calib(kitti_root / "training" / "calib" / "000134.txt")
     assert calib.P2.shape == (3, 4) and calib.P2.dtype == torch.float64
     assert calib.P2[0, 0].item() == pytest.approx(707.0493)
     assert calib.Tr_velo_to_cam[2, 3].item() == pytest.approx(-0.3321029)

@@ -24,7 +24,6 @@ from bench.geometry.iou import bev_iou, image_iou
 from kitti_toy import toy_frame, write_toy_root
 
 REPO = Path(__file__).resolve().parents[1]
-SAMPLES = REPO.parent / "shared" / "kitti_samples"
 RANGE = (0, -39.68, -3, 69.12, 39.68, 1)
 
 
@@ -338,13 +337,12 @@ def test_fov_only_drops_points_outside_the_image(tmp_path):
     assert torch.equal(fov.boxes, full.boxes)  # boxes are not cut by the FOV
 
 
-@pytest.mark.skipif(not (SAMPLES / "training").is_dir(), reason=f"real KITTI frames not found at {SAMPLES}")
-def test_gt_database_of_real_frame_outside_the_root(tmp_path, monkeypatch):
+def test_gt_database_of_real_frame_outside_the_root(tmp_path, monkeypatch, kitti_root):
     """The shared KITTI root must stay untouched: db_root puts the database elsewhere."""
-    s = GTSampler(SAMPLES, CLASS_NAMES, {"Car": 5}, db_split="val", velodyne_dir="velodyne_reduced",
+    s = GTSampler(kitti_root, CLASS_NAMES, {"Car": 5}, db_split="val", velodyne_dir="velodyne_reduced",
                   db_root=tmp_path)
     assert s.db_dir == tmp_path / "val_velodyne_reduced" and len(s.index["name"]) == 15
-    assert s.index["num_points"].min() >= 3 and not (SAMPLES / "gt_database").exists()
+    assert s.index["num_points"].min() >= 3 and not (kitti_root / "gt_database").exists()
     # A root we may not write to (simulated: tests may run as root) gives an error naming the way out.
     def refuse(self, *a, **k):
         raise PermissionError(13, "Permission denied")

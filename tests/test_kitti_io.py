@@ -15,23 +15,17 @@ from bench.geometry.boxes import points_in_boxes
 from bench.geometry.calib import CalibError
 from models.types import Detections
 
-REPO = Path(__file__).resolve().parents[1]
-SAMPLES = REPO.parent / "shared" / "kitti_samples"
-needs_samples = pytest.mark.skipif(not (SAMPLES / "training").is_dir(),
-                                   reason=f"real KITTI frames not found at {SAMPLES} (see its README)")
-VAL = SAMPLES / "training"
-
 
 @pytest.fixture(scope="module")
-def frame134():
-    return (kitti.read_points(VAL / "velodyne_reduced" / "000134.bin"),
-            kitti.read_label(VAL / "label_2" / "000134.txt"),
-            kitti.read_calib(VAL / "calib" / "000134.txt"))
+def frame134(kitti_root: Path):
+    val = kitti_root / "training"
+    return (kitti.read_points(val / "velodyne_reduced" / "000134.bin"),
+            kitti.read_label(val / "label_2" / "000134.txt"),
+            kitti.read_calib(val / "calib" / "000134.txt"))
 
 
 # ----------------------------------------------------------------------------- real frames
 
-@needs_samples
 def test_real_frame_counts(frame134):
     points, objs, _ = frame134
     assert points.shape == (19097, 4) and points.dtype == np.float32
@@ -48,7 +42,6 @@ def test_real_frame_counts(frame134):
     assert objs.rotation_y[0] == pytest.approx(-1.57) and objs.alpha[0] == pytest.approx(-1.33)
 
 
-@needs_samples
 def test_real_boxes_hold_their_points(frame134):
     points, objs, calib = frame134
     boxes, labels = kitti.kitti_to_lidar(objs, calib, CLASS_NAMES)
@@ -59,10 +52,9 @@ def test_real_boxes_hold_their_points(frame134):
     assert (boxes[:, 0] > 0).all() and (boxes[:, 2] > -1.5).all() and (boxes[:, 2] < 0.5).all()
 
 
-@needs_samples
-def test_real_test_split_has_no_labels():
-    assert kitti.read_split(SAMPLES, "test") == ["000002"]
-    paths = kitti.frame_paths(SAMPLES, "test", "000002", "velodyne_reduced")
+def test_real_test_split_has_no_labels(kitti_root):
+    assert kitti.read_split(kitti_root, "test") == ["000002"]
+    paths = kitti.frame_paths(kitti_root, "test", "000002", "velodyne_reduced")
     assert "label" not in paths and paths["points"].is_file() and paths["calib"].is_file()
     assert kitti.read_points(paths["points"]).shape[1] == 4
 
@@ -151,7 +143,6 @@ def test_write_label_rejects_non_finite(tmp_path):
         kitti.write_label(tmp_path / "x.txt", objs)
 
 
-@needs_samples
 def test_detections_to_kitti_inverts_kitti_to_lidar(frame134, tmp_path):
     _, objs, calib = frame134
     boxes, labels = kitti.kitti_to_lidar(objs, calib, CLASS_NAMES)
@@ -232,10 +223,9 @@ def test_label_parser_only_raises_format_errors(lines):
         assert len(objs) == sum(1 for line in lines if line.split())
 
 
-@needs_samples
 @pytest.mark.parametrize("key", ["P2", "R0_rect", "Tr_velo_to_cam"])
-def test_calib_missing_key_names_file_and_key(tmp_path, key):
-    text = (VAL / "calib" / "000134.txt").read_text()
+def test_calib_missing_key_names_file_and_key(tmp_path, key, kitti_root):
+    text = (kitti_root / "training" / "calib" / "000134.txt").read_text()
     p = tmp_path / "000134.txt"
     p.write_text("\n".join(line for line in text.splitlines() if not line.startswith(key + ":")) + "\n")
     with pytest.raises(CalibError, match=rf"000134\.txt.*missing.*{key}"):
@@ -256,9 +246,8 @@ def test_missing_split_file_is_named(tmp_path):
 
 # ----------------------------------------------------------------------------- images and FOV
 
-@needs_samples
-def test_image_size_from_png_header(tmp_path):
-    assert kitti.read_image_size(VAL / "image_2" / "000134.png") == (1224, 370)  # not the usual 1242 x 375
+def test_image_size_from_png_header(tmp_path, kitti_root):
+    assert kitti.read_image_size(kitti_root / "training" / "image_2" / "000134.png") == (1224, 370)  # not the usual 1242 x 375
     assert kitti.read_image_size(tmp_path / "missing.png") == kitti.DEFAULT_IMAGE_SIZE
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"GIF89a" + b"\0" * 30)
@@ -266,7 +255,6 @@ def test_image_size_from_png_header(tmp_path):
         kitti.read_image_size(bad)
 
 
-@needs_samples
 def test_fov_mask_on_reduced_cloud(frame134):
     """velodyne_reduced is KITTI's own camera-FOV crop, so almost every point passes our FOV test,
     while points behind the car or far to the side do not."""

@@ -18,14 +18,6 @@ from models.pillarbin import PAPER_PILLAR_CAPS
 from models.types import BEVGrid
 
 REPO = Path(__file__).resolve().parents[1]
-KITTI = REPO.parent / "shared" / "kitti_samples"
-FRAME = KITTI / "training" / "velodyne_reduced" / "000134.bin"
-
-
-def kitti_points() -> torch.Tensor:
-    if not FRAME.exists():
-        pytest.skip(f"real KITTI frame not found at {FRAME} (see the shared kitti_samples README)")
-    return torch.from_numpy(np.fromfile(FRAME, dtype=np.float32).reshape(-1, 4))
 
 
 # --- configs ----------------------------------------------------------------------------------
@@ -54,8 +46,8 @@ def test_pillarbin_cpu_matches_pointpillars_cpu_but_for_the_head() -> None:
     assert pb.head._target_ == "models.heads.bin.BinHead" and pp.head._target_ != pb.head._target_
 
 
-def test_full_pillarbin_predicts_on_a_real_frame() -> None:
-    points = kitti_points()
+def test_full_pillarbin_predicts_on_a_real_frame(kitti_points: torch.Tensor) -> None:
+    points = kitti_points
     det = build_detector(compose_model("pillarbin")).eval()
     assert isinstance(det.head, BinHead)
     assert det.voxelizer.max_voxels == (12000, 12000) and det.voxelizer.max_points_per_voxel == 100
@@ -192,10 +184,10 @@ def network_flops(model: str, points: torch.Tensor) -> dict[str, int]:
     return flops
 
 
-def test_pillarbin_network_costs_within_10_percent_of_pointpillars() -> None:
+def test_pillarbin_network_costs_within_10_percent_of_pointpillars(kitti_points: torch.Tensor) -> None:
     """The deterministic side of the speed target: the bin head (one 1x1 conv) and the larger
     pillar caps add under 10 % to PointPillars' 68.6 GFLOP on a real frame."""
-    points = kitti_points()
+    points = kitti_points
     pp, pb = network_flops("pointpillars", points), network_flops("pillarbin", points)
     assert pb["backbone"] == pp["backbone"]
     assert 66e9 < sum(pp.values()) < 71e9                       # OpenPCDet's figure: 68.6 GFLOP
@@ -205,13 +197,13 @@ def test_pillarbin_network_costs_within_10_percent_of_pointpillars() -> None:
 
 @pytest.mark.benchmark(group="pillarbin-vs-pointpillars-predict")
 @pytest.mark.parametrize("model", ["pointpillars", "pillarbin"])
-def test_bench_predict_on_a_real_frame(benchmark, model: str) -> None:
+def test_bench_predict_on_a_real_frame(benchmark, model: str, kitti_points: torch.Tensor) -> None:
     """Voxelize -> network -> decode -> NMS, batch 1, KITTI frame 000134, the fp32 inference fast
     path (models.inference). Pillar-Bin's target: within 10 % of PointPillars' latency (the paper:
     48 vs 52 FPS); compare the two rows of this group."""
     from models.inference import InferenceDetector
 
-    points = kitti_points()
+    points = kitti_points
     det = InferenceDetector(build_detector(compose_model(model)), precision="fp32")
     det.predict([points])                              # warm-up (allocator, first-call paths)
     pred = benchmark(lambda: det.predict([points]))

@@ -16,7 +16,6 @@ from bench.profile import load_weights
 from models.build import build_detector, compose_model
 
 REPO = Path(__file__).resolve().parents[1]
-KITTI_FRAME = REPO / ".." / "shared" / "kitti_samples" / "training" / "velodyne_reduced" / "000134.bin"
 
 
 def _tiny_model(seed: int):
@@ -47,11 +46,9 @@ def test_speed_block_stages_and_flops() -> None:
     assert model.training is False
 
 
-def test_cli_profiles_a_real_frame_into_its_run_folder(tmp_path: Path) -> None:
-    if not KITTI_FRAME.is_file():
-        pytest.skip(f"real KITTI frame not found at {KITTI_FRAME} (see ../shared/kitti_samples/README.md)")
+def test_cli_profiles_a_real_frame_into_its_run_folder(tmp_path: Path, kitti_frame_file: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "bench.profile", "model=pointpillars_cpu", f"points={KITTI_FRAME}",
+    proc = subprocess.run([sys.executable, "-m", "bench.profile", "model=pointpillars_cpu", f"points={kitti_frame_file}",
                            "device=cpu", "warmup=1", "iterations=2", f"results_dir={tmp_path / 'results'}"],
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -62,5 +59,5 @@ def test_cli_profiles_a_real_frame_into_its_run_folder(tmp_path: Path) -> None:
     assert rec["memory"]["inference"]["cpu_rss_peak_mb"] > 0 and rec["memory"]["inference"]["cuda_allocated_peak_mb"] is None
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results"]
     bad = subprocess.run([sys.executable, "-m", "bench.profile", "precision=fp8", f"results_dir={tmp_path / 'r2'}",
-                          f"points={KITTI_FRAME}"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+                          f"points={kitti_frame_file}"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "fp32, bf16" in bad.stderr

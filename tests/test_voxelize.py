@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import logging
 from contextlib import contextmanager
-from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -14,11 +12,6 @@ from hypothesis import strategies as st
 
 import models.encoders.voxelize as voxelize_module
 from models.encoders.voxelize import Voxelizer, first_point_of_cell, grid_shape_of
-
-REPO = Path(__file__).resolve().parents[1]
-SAMPLES = REPO.parent / "shared" / "kitti_samples"
-FRAME = SAMPLES / "training" / "velodyne_reduced" / "000134.bin"
-needs_samples = pytest.mark.skipif(not FRAME.is_file(), reason=f"real KITTI frame not found at {FRAME} (see its README)")
 
 PP_RANGE = [0.0, -39.68, -3.0, 69.12, 39.68, 1.0]
 PILLAR = [0.16, 0.16, 4.0]
@@ -39,10 +32,6 @@ def _strategy(name: str):
         voxelize_module.DENSE_TABLE_MAX_CELLS = saved
 
 
-def _frame() -> torch.Tensor:
-    return torch.from_numpy(np.fromfile(FRAME, dtype=np.float32).reshape(-1, 4))
-
-
 def _spconv(points, vs, rng, max_points, max_voxels):
     pv = pytest.importorskip("spconv.pytorch.utils", reason="spconv not installed (pip install spconv)")
     gen = pv.PointToVoxel(vsize_xyz=vs, coors_range_xyz=rng, num_point_features=points.shape[1],
@@ -59,11 +48,10 @@ def _assert_same(ours, ref):
     assert torch.equal(ours.features, v)
 
 
-@needs_samples
 @pytest.mark.parametrize("strategy", STRATEGIES)
 @pytest.mark.parametrize("max_voxels", [40000, 2500])
-def test_equals_spconv_on_real_frame(max_voxels, strategy, caplog):
-    pts = _frame()
+def test_equals_spconv_on_real_frame(max_voxels, strategy, caplog, kitti_points):
+    pts = kitti_points
     vz = Voxelizer(PP_RANGE, PILLAR, 32, (16000, max_voxels)).eval()
     with caplog.at_level(logging.WARNING), _strategy(strategy):
         out = vz([pts])
@@ -76,11 +64,10 @@ def test_equals_spconv_on_real_frame(max_voxels, strategy, caplog):
     assert ("max_voxels=2500" in caplog.text) == capped
 
 
-@needs_samples
 @pytest.mark.parametrize("strategy", STRATEGIES)
-def test_equals_spconv_voxels_small_cap_per_voxel(strategy):
+def test_equals_spconv_voxels_small_cap_per_voxel(strategy, kitti_points):
     """3D voxels (SECOND grid) and a per-voxel cap that bites: the first points in input order stay."""
-    pts = _frame()
+    pts = kitti_points
     rng, vs = [0.0, -40.0, -3.0, 70.4, 40.0, 1.0], [0.2, 0.2, 0.4]
     with _strategy(strategy):
         out = Voxelizer(rng, vs, 3, 40000).eval()([pts])

@@ -1,0 +1,44 @@
+"""Fixtures shared by the test files: the real KITTI sample frames.
+
+The frames are not part of the repository: they lie in ``../shared/kitti_samples`` relative to
+its root, a KITTI root holding frame 000134 (split ``val``, ``training/velodyne_reduced``,
+``label_2``, ``calib``, ``image_2``) and frame 000002 (split ``test``). A test that needs them
+asks for one of these fixtures and is skipped, with the path it looked at, where they are absent.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+KITTI_SAMPLES = REPO.parent / "shared" / "kitti_samples"
+FRAME_134 = KITTI_SAMPLES / "training" / "velodyne_reduced" / "000134.bin"
+
+
+def _require(path: Path) -> Path:
+    """``path`` if it exists, else skip the calling test saying where the samples were looked for."""
+    if not path.exists():
+        pytest.skip(f"real KITTI frames not found at {path} (see ../shared/kitti_samples/README.md)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def kitti_root() -> Path:
+    """The KITTI root of the shared sample frames (``ImageSets/``, ``training/``, ``testing/``)."""
+    return _require(KITTI_SAMPLES / "training").parent
+
+
+@pytest.fixture(scope="session")
+def kitti_frame_file() -> Path:
+    """``training/velodyne_reduced/000134.bin`` of the shared samples: float32 (x, y, z, r) rows."""
+    return _require(FRAME_134)
+
+
+@pytest.fixture
+def kitti_points(kitti_frame_file: Path) -> torch.Tensor:
+    """Frame 000134's points, (N, 4) float32 x, y, z, reflectance; a fresh tensor for each test,
+    so a test that changes it in place cannot change another's input."""
+    return torch.from_numpy(np.fromfile(kitti_frame_file, dtype=np.float32).reshape(-1, 4))
