@@ -38,7 +38,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import hydra
 import torch
@@ -48,6 +48,8 @@ from bench import distributed as D
 from bench.loop import checkpoint as ckpt
 from bench.loop import engine, metrics, seeding
 from bench.loop.config import check_overrides, config_group_key, group_label, register_resolvers
+from bench.loop.curve import LearningCurve, cpu_seconds, make_point
+from bench.loop.curve import Settings as CurveSettings
 from bench.loop.memory import PeakMemory
 from bench.loop.signals import Interrupted, StopRequest
 
@@ -58,7 +60,7 @@ register_resolvers()
 
 # Files and folders a fresh (non-resumed) run clears from a previous run of the same name.
 _RUN_ARTIFACTS = ("metrics.json", "checkpoints", "predictions", "bev", "recall.csv", "recall.png",
-                  "pr_3d.png", "pr_bev.png")
+                  "pr_3d.png", "pr_bev.png", "curve.csv", "curve.png")
 
 
 def _clear_previous(run_dir: Path) -> None:
@@ -87,8 +89,16 @@ def per_rank_batch(batch_size: int, ctx: D.DistContext) -> int:
 
 
 def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckpt_dir: Path,
-          config_key: str, stop: StopRequest, ctx: D.DistContext | None = None) -> dict[str, Any]:
+          config_key: str, stop: StopRequest, ctx: D.DistContext | None = None,
+          score: Callable[[], dict[str, Any] | None] | None = None, curve: LearningCurve | None = None,
+          publish: Callable[[LearningCurve], None] | None = None) -> dict[str, Any]:
     """The training phase: epochs of :func:`engine.train_one_epoch` with a checkpoint after each.
+
+    Learning curve (:mod:`bench.loop.curve`): with ``eval.every=N`` and a ``score`` function
+    (:func:`score_val`; every rank calls it) the val split is scored after every N-th epoch but
+    the last; each point goes into ``curve`` (restored from and saved in the checkpoints), the
+    best one's weights into ``checkpoints/best.pt``, and ``publish(curve)`` runs on the main rank.
+    With ``train.until_plateau`` training stops at the first plateau, else at ``train.max_epochs``.
 
     Resumes from ``ckpt_dir`` when ``cfg.resume`` and a checkpoint exist. Returns the ``train``
     block of metrics.json. Raises :class:`Interrupted` on SIGINT/SIGTERM (after a checkpoint) and
@@ -100,6 +110,8 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
     """
     ctx = ctx or D.DistContext(device=device)
     t = cfg.train
+    lc = curve if curve is not None else LearningCurve(CurveSettings.from_config(cfg))
+    cap = lc.settings.max_epochs
     local_batch = per_rank_batch(int(t.batch_size), ctx)
     loss_fn = D.wrap_ddp(model, ctx)
     per_epoch = engine.batches_per_epoch(len(train_ds), t.batch_size, t.drop_last, t.max_batches_per_epoch)
@@ -107,7 +119,7 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
         raise ValueError(f"the train split ({cfg.dataset.train_split}) has {len(train_ds)} frames: no full batch of "
                          f"train.batch_size={t.batch_size} (drop_last={t.drop_last}); lower the batch size")
     optimizer, scheduler = engine.build_optimizer(
-        model, lr=t.lr, weight_decay=t.weight_decay, total_steps=t.epochs * per_epoch, betas=t.betas,
+        model, lr=t.lr, weight_decay=t.weight_decay, total_steps=cap * per_epoch, betas=t.betas,
         pct_start=t.pct_start, div_factor=t.div_factor, final_div_factor=t.final_div_factor, moms=t.moms)
     use_amp = bool(t.amp) and device.startswith("cuda")
     amp_dtype = _amp_dtype(t.amp_dtype)
@@ -128,6 +140,7 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
             scaler.load_state_dict(state["scaler"])
         pos = ckpt.Position(state["epoch"], state["batch"], state["step"])
         history = list(state.get("loss_history", []))
+        lc.load_state(state.get("curve"))
         rngs = state.get("rng_ranks") or [state["rng"]]
         resume_rng = (rngs[ctx.rank] if len(rngs) == ctx.world_size else rngs[0]) if pos.batch else None
         resume_sums = state.get("epoch_sums") if pos.batch else None
@@ -144,7 +157,7 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
         return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict() if scaler else None,
                 "rng": rngs[0], "rng_ranks": rngs if ctx.distributed else None, "loss_history": list(history),
-                "epoch_sums": epoch_sums, "world_size": ctx.world_size,
+                "epoch_sums": epoch_sums, "world_size": ctx.world_size, "curve": lc.state(),
                 "meta": {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key}}
 
     def save(state: dict[str, Any], position: ckpt.Position) -> Path:
@@ -153,20 +166,58 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
             return ckpt.save(ckpt_dir, state, position, keep=t.keep_checkpoints)
         return ckpt_dir / (f"epoch_{position.epoch:03d}.pt" if position.batch == 0 else "interrupt.pt")
 
+    def evaluate_now(epochs_done: int, step: int) -> bool:
+        """Score the val split and add the point (best checkpoint, publish); True, on every rank,
+        when ``until_plateau`` and the curve has reached a plateau."""
+        t0 = time.perf_counter()
+        scored = score()
+        lc.clock.eval_wall_s += time.perf_counter() - t0
+        reached = False
+        if ctx.is_main:
+            i = epochs_done - 1
+            losses = lc.parts_history[i] if len(lc.parts_history) == len(history) else {"loss": history[i]}
+            point = make_point(epochs_done, step, lc.clock, losses, scored, lc.settings.key, time.perf_counter() - t0)
+            if lc.add(point):
+                ckpt.save_best(ckpt_dir, {"model": model.state_dict(), "meta": state_dict_meta},
+                               {"epoch": epochs_done, "step": step, "metric": lc.settings.key.name,
+                                "value": point["metric"], "interval": point["metric_interval"]})
+            verdict = lc.verdict()
+            log.info("epoch %d: %s = %.2f; %s", epochs_done, lc.settings.key.name, point["metric"], verdict.detail)
+            if publish is not None:
+                publish(lc)
+            reached = lc.settings.until_plateau and verdict.reached is True
+        return D.broadcast_flag(reached, ctx)
+
+    state_dict_meta = {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key}
     t_start, step = time.perf_counter(), pos.step
-    for epoch in range(pos.epoch, t.epochs):
+    at_plateau = False
+    if score is not None and pos.batch == 0 and pos.epoch > 0:
+        # An epoch's checkpoint is written before its evaluation: one that did not finish is done
+        # now (same weights, same result); a run that had stopped at a plateau stops again.
+        if lc.settings.due(pos.epoch) and not lc.evaluated(pos.epoch):
+            at_plateau = evaluate_now(pos.epoch, step)
+        elif lc.settings.until_plateau and ctx.is_main:
+            at_plateau = lc.verdict().reached is True
+        at_plateau = D.broadcast_flag(at_plateau, ctx)
+    epochs_done = pos.epoch
+    for epoch in range(pos.epoch, cap):
+        if at_plateau:
+            break
         start_batch = pos.batch if epoch == pos.epoch else 0
         seeding.seed_everything(seeding.epoch_seed(cfg.seed, epoch))
         loader = engine.make_loader(train_ds, local_batch, shuffle=True, num_workers=t.num_workers,
                                     seed=cfg.seed, epoch=epoch, start_batch=start_batch, drop_last=t.drop_last,
                                     rank=ctx.rank, world_size=ctx.world_size)
+        wall0, cpu0 = time.perf_counter(), cpu_seconds()
         res = engine.train_one_epoch(
             model, loader, optimizer, scheduler, device=device, epoch=epoch, num_batches=per_epoch, step=step,
             start_batch=start_batch, resume_rng=resume_rng if start_batch else None, grad_clip=t.grad_clip,
             amp=use_amp, amp_dtype=amp_dtype, scaler=scaler, stop=stop, progress=t.progress and ctx.is_main,
             sums=resume_sums if start_batch else None, loss_fn=loss_fn,
-            desc=f"epoch {epoch + 1}/{t.epochs}")
+            desc=f"epoch {epoch + 1}/{cap}")
         step = res.step
+        lc.clock.train_wall_s += time.perf_counter() - wall0
+        lc.clock.train_cpu_s += D.mean_over_ranks({"cpu": cpu_seconds() - cpu0}, ctx)["cpu"] * ctx.world_size
         if ctx.distributed:  # the global batch's loss (rank 0 alone saw half of it)
             res.sums = D.mean_over_ranks(res.sums, ctx)
             n = max(1, res.batches_done)
@@ -176,16 +227,21 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
             path = save(state_dict(res.sums), ckpt.Position(epoch, res.batches_done, step))
             raise Interrupted(stop.signum or 2, str(path))
         history.append(res.mean_loss)
+        lc.parts_history.append(dict(res.parts))
+        epochs_done = epoch + 1
         path = save(state_dict(), ckpt.Position(epoch + 1, 0, step))
         terms = " ".join(f"{k}={v:.3f}" for k, v in res.parts.items() if k != "loss")
-        log.info("epoch %d/%d: loss %.4f (%s) %.1f frames/s; checkpoint %s", epoch + 1, t.epochs, res.mean_loss,
+        log.info("epoch %d/%d: loss %.4f (%s) %.1f frames/s; checkpoint %s", epoch + 1, cap, res.mean_loss,
                  terms, res.frames * ctx.world_size / max(res.seconds, 1e-9), path.name)
         if stop.requested:
             raise Interrupted(stop.signum or 2, str(path))
+        if score is not None and lc.settings.due(epoch + 1):
+            at_plateau = evaluate_now(epoch + 1, step)
     skipped = getattr(train_ds, "skipped", None)
     if skipped and any(skipped.values()):
         log.warning("train split: skipped while reading (counted, see metrics.json train.skipped_frames): %s", skipped)
-    return {"epochs": t.epochs, "iterations": step, "batch_size": t.batch_size, "iters_per_epoch": per_epoch,
+    return {"epochs": epochs_done, "max_epochs": cap, "stopped_at_plateau": at_plateau, **lc.clock.as_dict(),
+            "iterations": step, "batch_size": t.batch_size, "iters_per_epoch": per_epoch,
             "world_size": ctx.world_size, "per_rank_batch_size": local_batch,
             "sync_bn": bool(ctx.distributed and cfg.dist.sync_bn),
             "loss_history": history, "final_loss": history[-1] if history else None,
@@ -223,6 +279,46 @@ def _speed_runner(model: torch.nn.Module, predictor: torch.nn.Module, fast_path:
         return model
 
 
+def _predict_val(cfg: DictConfig, predictor: torch.nn.Module, val_ds: Any, device: str, stop: StopRequest | None,
+                 ctx: D.DistContext) -> list[tuple[str, Any, torch.Tensor]]:
+    """The first ``eval.max_frames`` val frames predicted (engine.predict_dataset's tuples); under
+    torchrun each rank predicts its share and every rank gets them all, once each, in dataset order."""
+    e = cfg.eval
+    loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
+                                epoch=0, rank=ctx.rank, world_size=ctx.world_size,
+                                limit=e.max_frames if ctx.distributed else None)
+    frames = engine.predict_dataset(predictor, loader, device, progress=cfg.train.progress and ctx.is_main,
+                                    max_frames=None if ctx.distributed else e.max_frames, stop=stop)
+    if ctx.distributed:  # each frame once (the shards' padding repeats some), in dataset order
+        order = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
+        frames = D.gather_by_key(frames, key=lambda f: order[f[0]], ctx=ctx)
+    return frames
+
+
+def score_val(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, ckpt_dir: Path,
+              stop: StopRequest | None = None, ctx: D.DistContext | None = None) -> dict[str, Any] | None:
+    """A learning-curve point's scores: the val split predicted and scored as :func:`evaluate`
+    does it (same predictor, frames and bootstrap seed), without files, plots or timing.
+
+    Returns {"ap", "recall"} on the main rank, None on the others (every rank must call it under
+    torchrun). Raises :class:`Interrupted` on a stop request (resume evaluates again).
+    """
+    ctx = ctx or D.DistContext(device=device)
+    from bench.loop.curve import score_frames
+    from models.inference import DEFAULT_BF16_STAGES
+
+    e = cfg.eval
+    predictor = _predictor(model, str(e.get("precision", "fp32")), tuple(e.get("bf16_stages", DEFAULT_BF16_STAGES)))
+    frames = _predict_val(cfg, predictor, val_ds, device, stop, ctx)
+    if stop is not None and stop.requested:
+        raise Interrupted(stop.signum or 2, str(ckpt.latest(ckpt_dir)))
+    if not ctx.is_main:
+        return None
+    return score_frames(frames, val_ds, list(cfg.dataset.class_names), image_size=e.image_size, fov_only=e.fov_only,
+                        bootstrap=e.bootstrap, seed=cfg.seed, relaxed=e.relaxed, recall_ks=e.recall_ks,
+                        recall_ious=e.recall_ious)
+
+
 def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, run_dir: Path,
              stop: StopRequest | None = None, ctx: D.DistContext | None = None) -> dict[str, Any] | None:
     """Predict the val split, score it, time the detector; returns the metrics.json blocks
@@ -242,15 +338,8 @@ def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, 
     from models.inference import DEFAULT_BF16_STAGES
 
     predictor = _predictor(model, precision, tuple(e.get("bf16_stages", DEFAULT_BF16_STAGES)))
-    loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
-                                epoch=0, rank=ctx.rank, world_size=ctx.world_size,
-                                limit=e.max_frames if ctx.distributed else None)
     with PeakMemory(device) as mem:
-        frames = engine.predict_dataset(predictor, loader, device, progress=cfg.train.progress and ctx.is_main,
-                                        max_frames=None if ctx.distributed else e.max_frames, stop=stop)
-    if ctx.distributed:  # each frame once (the shards' padding repeats some), in dataset order
-        order = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
-        frames = D.gather_by_key(frames, key=lambda f: order[f[0]], ctx=ctx)
+        frames = _predict_val(cfg, predictor, val_ds, device, stop, ctx)
     if stop is not None and stop.requested:  # the weights are in the last checkpoint: resume re-evaluates
         raise Interrupted(stop.signum or 2, str(ckpt.latest(run_dir / "checkpoints")))
     if not ctx.is_main:
@@ -320,21 +409,33 @@ def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] 
         seeding.seed_everything(int(cfg.seed))
         seeding.make_deterministic(device)
         stack.enter_context(raw_stop)
+        lc = LearningCurve(CurveSettings.from_config(cfg))  # its keys fail here, before any work
         train_ds, val_ds = _build_datasets(cfg, ctx)
         model = engine.build_detector(cfg.model)
         if ctx.distributed and cfg.dist.sync_bn:
             model = D.sync_batchnorm(model, device)
         model = model.to(device)
+        ckpt_dir = run_dir / "checkpoints"
+
+        def publish(curve: LearningCurve) -> None:  # each point as it comes: long runs show progress
+            record["curve"] = list(curve.points)
+            _write_curve_files(cfg, curve, run_dir)
+            write()
+
+        score = (lambda: score_val(cfg, model, val_ds, device, ckpt_dir, stop, ctx)) if lc.settings.every else None
         with PeakMemory(device) as train_mem:
-            record["train"] = train(cfg, model, train_ds, device, run_dir / "checkpoints", key, stop, ctx)
+            record["train"] = train(cfg, model, train_ds, device, ckpt_dir, key, stop, ctx, score=score, curve=lc,
+                                    publish=publish)
         record["memory"] = {"train": train_mem.as_dict(), "inference": None}
         write()
         model = D.revert_sync_batchnorm(model)  # evaluation and timing use the plain layers
+        t_eval = time.perf_counter()
         ev = evaluate(cfg, model, val_ds, device, run_dir, stop, ctx)
         if ev is not None:
             record["memory"]["inference"] = ev.pop("inference_memory")
             record.update(ev)
-            record["artifacts"]["checkpoint"] = str(ckpt.latest(run_dir / "checkpoints").relative_to(run_dir))
+            record["artifacts"]["checkpoint"] = str(ckpt.latest(ckpt_dir).relative_to(run_dir))
+            record.update(_finish_curve(cfg, lc, record, model, run_dir, time.perf_counter() - t_eval))
         record["status"] = "completed"
     except Interrupted as e:
         record["status"], record["error"] = "interrupted", metrics.error_block(e)
@@ -351,6 +452,58 @@ def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] 
         stack.close()
         D.shutdown()
     return record
+
+
+def _write_curve_files(cfg: DictConfig, lc: LearningCurve, run_dir: Path) -> dict[str, str]:
+    """curve.csv and curve.png of the points so far; returns their artifact entries."""
+    from bench.loop import curve as C
+
+    out = {"curve_csv": str(C.write_csv(run_dir / "curve.csv", lc.points).relative_to(run_dir))}
+    best = lc.best()
+    try:
+        png = C.plot(run_dir / "curve.png", lc.points, lc.settings.key, best_epoch=best["epoch"] if best else None,
+                     title=f"{cfg.model.name} on {cfg.dataset.name}, seed {cfg.seed}: val AP during training")
+        if png is not None:
+            out["curve_png"] = str(png.relative_to(run_dir))
+    except Exception as e:  # noqa: BLE001 - a plot must never cost a run its metrics
+        log.warning("learning-curve plot unavailable (%s: %s); curve.csv has the numbers", type(e).__name__, e)
+    return out
+
+
+def _finish_curve(cfg: DictConfig, lc: LearningCurve, record: dict[str, Any], model: torch.nn.Module,
+                  run_dir: Path, eval_s: float) -> dict[str, Any]:
+    """The final evaluation as the curve's last point, then the ``curve``, ``best`` and ``stop``
+    blocks of metrics.json (bench.loop.metrics) and the curve files."""
+    tr, s = record["train"], lc.settings
+    epochs = int(tr["epochs"])
+    if s.until_plateau:
+        reason = "plateau" if tr["stopped_at_plateau"] else "max_epochs"
+    else:
+        reason = "epochs"
+    stop = {"reason": reason, "epochs": epochs, "max_epochs": s.max_epochs, "until_plateau": s.until_plateau,
+            "metric": s.key.name, "patience": s.patience, "plateau_reached": None,
+            "detail": "no evaluation during training (eval.every=null): the plateau is not known"}
+    if s.every is None:
+        return {"curve": None, "best": None, "stop": stop}
+    if not lc.evaluated(epochs):
+        losses = lc.parts_history[-1] if len(lc.parts_history) == len(tr["loss_history"]) \
+            else {"loss": tr["final_loss"]}
+        lc.clock.eval_wall_s += eval_s
+        point = make_point(epochs, tr["iterations"], lc.clock, losses, record, s.key, eval_s)
+        if lc.add(point):
+            ckpt.save_best(run_dir / "checkpoints", {"model": model.state_dict(), "meta": {
+                "model": cfg.model.name, "seed": cfg.seed, "config_key": record["config_key"]}},
+                {"epoch": epochs, "step": tr["iterations"], "metric": s.key.name, "value": point["metric"],
+                 "interval": point["metric_interval"]})
+    verdict = lc.verdict()
+    stop.update(plateau_reached=verdict.reached, detail=verdict.detail)
+    best = lc.best()
+    record["artifacts"].update(_write_curve_files(cfg, lc, run_dir))
+    record["artifacts"]["best_checkpoint"] = "checkpoints/best.pt"
+    log.info("stopped (%s) after %d epoch(s): %s", reason, epochs, verdict.detail)
+    return {"curve": list(lc.points), "stop": stop,
+            "best": {"metric": s.key.name, "epoch": best["epoch"], "step": best["step"], "value": best["metric"],
+                     "interval": best["metric_interval"], "file": "checkpoints/best.pt"}}
 
 
 def _build_datasets(cfg: DictConfig, ctx: D.DistContext) -> tuple[Any, Any]:

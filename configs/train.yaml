@@ -25,6 +25,9 @@ dist:
   timeout_s: 300        # every collective fails after this long (a dead or hung rank stops the job)
 
 eval:
+  every: null           # also score the val split every N epochs during training: learning curve, best
+                        # checkpoint, plateau (docs/learning_curves.md); null = only at the end
+  metric: Car.3d.R40.moderate   # CLASS.METRIC.SET.DIFFICULTY: the curve's figure (best checkpoint, plateau)
   precision: fp32       # fp32 | bf16: predict (and time) the val split under bf16 autocast (models.inference)
   bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in bf16 (models.inference)
   batch_size: 1

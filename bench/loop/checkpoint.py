@@ -5,6 +5,8 @@ Layout inside a run directory::
     checkpoints/epoch_003.pt     end of epoch 3 (1-based count of finished epochs)
     checkpoints/interrupt.pt     written on SIGINT/SIGTERM in the middle of an epoch
     checkpoints/latest.json      {"file": "epoch_003.pt", "epoch": 3, "batch": 0, "step": 375}
+    checkpoints/best.pt          the weights of the best learning-curve point (eval.every; see
+                                 bench.loop.curve), with best.json {"epoch", "step", "metric", "value"}
 
 A checkpoint file is a dict: ``model``, ``optimizer``, ``scheduler``, ``scaler`` (AMP, or None)
 state dicts; ``epoch`` (epochs finished), ``batch`` (batches of epoch ``epoch`` already done, 0 at
@@ -55,6 +57,16 @@ def save(ckpt_dir: Path, state: dict[str, Any], position: Position, keep: int = 
     atomic_write_json(ckpt_dir / POINTER, {"file": name, "epoch": position.epoch, "batch": position.batch,
                                            "step": position.step})
     _prune(ckpt_dir, keep=max(1, keep), current=name)
+    return path
+
+
+def save_best(ckpt_dir: Path, state: dict[str, Any], info: dict[str, Any]) -> Path:
+    """Write ``best.pt`` (``state`` + ``info``) and ``best.json`` (``info``), atomically. Never
+    pruned, and not the resume pointer: resume continues from :func:`latest`."""
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    path = ckpt_dir / "best.pt"
+    atomic_torch_save({**state, **info}, path)
+    atomic_write_json(ckpt_dir / "best.json", {"file": path.name, **info})
     return path
 
 

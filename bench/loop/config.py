@@ -59,6 +59,14 @@ def config_group_key(config: dict[str, Any]) -> str:
         ev.pop("precision", None)
         ev.pop("bf16_stages", None)
         pruned["eval"] = ev
+    # Learning-curve keys (bench.loop.curve): evaluating during training changes no result, so
+    # without until_plateau they are not configuration, and runs recorded before they existed
+    # keep their key; with until_plateau they decide when training stops.
+    if not (pruned.get("train") or {}).get("until_plateau"):
+        for block, keys in (("train", ("until_plateau", "max_epochs", "patience", "plateau_min_delta")),
+                            ("eval", ("every", "metric"))):
+            if isinstance(pruned.get(block), dict):
+                pruned[block] = {k: v for k, v in pruned[block].items() if k not in keys}
     blob = json.dumps(pruned, sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 

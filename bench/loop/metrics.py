@@ -40,7 +40,30 @@ half-written file and a killed run is visibly not completed. Top-level keys::
                      "fps", "stages_ms": {"voxelize", "encode", "backbone", "head",
                      "postprocess"}, "params", "flops_per_frame", "flops_note"}
     artifacts       relative paths of predictions/ (KITTI label_2 + score), recall.csv,
-                    plots and the final checkpoint
+                    plots and the final checkpoint; with eval.every also "curve_csv", "curve_png"
+                    and "best_checkpoint"
+
+Learning curve (bench.loop.curve; added keys, null in runs without them)::
+
+    train           also "epochs" = epochs trained (train.epochs unless stopped at a plateau),
+                    "max_epochs" (the epochs the one-cycle schedule spans), "stopped_at_plateau",
+                    "train_wall_s" / "train_cpu_s" (training epochs only, CPU of every rank and
+                    loader worker, cumulative over resumes), "eval_wall_s" (evaluations during
+                    training); "time_s" stays this process's wall time of the training phase
+    curve           null without eval.every; else one point per evaluation, in epoch order:
+                    {"epoch", "step", "train_wall_s", "train_cpu_s", "eval_wall_s", "wall_s"
+                     (train + eval so far), "eval_s" (this evaluation), "loss", "losses" (the
+                     epoch's mean loss terms), "metric" (eval.metric's value), "metric_interval"
+                     ([lo, hi] or null), "ap" (BEV and 3D AP of every class, R11 and R40, with an
+                     "intervals" key of the same nesting), "recall" {"ks", "pre_nms"}}; the last
+                    point is the final evaluation's
+    best            {"metric", "epoch", "step", "value", "interval", "file": "checkpoints/best.pt"}
+                    or null: the point with the highest eval.metric (the earliest of equals)
+    stop            {"reason": "epochs" (the schedule's train.epochs) | "plateau" (until_plateau
+                     stopped it) | "max_epochs" (until_plateau reached its cap), "epochs",
+                     "max_epochs", "until_plateau", "metric", "patience", "plateau_reached"
+                     (true / false / null = too few evaluations or no curve), "detail" (the rule's
+                     numbers in words)}
 
 Blocks a run has not reached yet are null. ``profile.json`` (``python -m bench.profile``) holds
 the same ``memory`` (key ``inference``) and ``speed`` blocks.
@@ -56,7 +79,7 @@ from bench.io_atomic import atomic_write_json
 
 SCHEMA_VERSION = 1
 STATUSES = ("running", "completed", "failed", "interrupted")
-BLOCKS = ("train", "ap", "recall", "memory", "speed", "artifacts")
+BLOCKS = ("train", "ap", "recall", "memory", "speed", "artifacts", "curve", "best", "stop")
 
 
 def utc_now() -> str:

@@ -23,4 +23,11 @@ train:
   amp: true                     # mixed precision on CUDA only (ignored on CPU)
   amp_dtype: float16            # float16 (with a GradScaler) | bfloat16
   keep_checkpoints: 2
+  # Stop at a plateau of the learning curve (needs eval.every; docs/learning_curves.md): when the
+  # last `patience` evaluations of eval.metric are no better than the earlier best by more than its
+  # bootstrap 95 % half-width (or plateau_min_delta AP points, the larger), or at max_epochs.
+  until_plateau: false
+  max_epochs: null              # with until_plateau: the cap and the schedule's length (null = epochs)
+  patience: 3
+  plateau_min_delta: 0.0
   progress: true
