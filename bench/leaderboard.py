@@ -20,12 +20,17 @@ Tables (Markdown ``leaderboard.md``, LaTeX ``leaderboard.tex``, one CSV per tabl
 * ``noise``: every pair of rows compared on the main figure (Car 3D moderate by default): a
   difference is called real only when it exceeds the sum of both rows' noise half-widths (the
   larger of the bootstrap half-width and 1.96 standard errors over seeds);
+* ``curves``: each row's learning curve (runs with ``eval.every``; :mod:`bench.loop.curve`): the
+  main figure (mean over seeds) at each evaluated epoch, evaluations, training time, why the runs
+  stopped and whether they had reached a plateau; the AP tables' ``plateau`` column marks the
+  rows that had not (``no``) or never measured one (``no curve``);
 * ``profiles``: every ``<results_dir>/profile/*/profile.json`` (``python -m bench.profile``), e.g.
   GPU timings of models trained elsewhere;
 * ``not_completed``: the runs left out, with status and error.
 
-Plots: ``recall_vs_k.png`` (recall against K per row) and ``ap_vs_fps.png`` (main figure
-against FPS, with interval bars; the device is in the axis label).
+Plots: ``recall_vs_k.png`` (recall against K per row), ``ap_vs_fps.png`` (main figure
+against FPS, with interval bars; the device is in the axis label) and ``curves.png`` (main
+figure against epoch and against training CPU time, one line per run, coloured by row).
 """
 from __future__ import annotations
 
@@ -190,6 +195,7 @@ def ap_table(groups: Sequence[Group], metric: str, ap_set: str, classes: Sequenc
                 longs.append({"table": f"ap_{metric}", "configuration": g.label, "class": cls, "metric": metric,
                               "ap_set": ap_set, "difficulty": d, "mean": s.mean, "sd": s.sd, "n": s.n,
                               "ci_lo": s.lo, "ci_hi": s.hi})
+            row["plateau"] = plateau_mark(g)
             rows.append(row)
     return pd.DataFrame(rows), pd.DataFrame(longs)
 
@@ -239,6 +245,53 @@ def recall_table(groups: Sequence[Group], stage: str, metric: str, iou: float) -
                           "k": k, "mean": s.mean, "sd": s.sd, "n": s.n})
         rows.append(row)
     return pd.DataFrame(rows), pd.DataFrame(longs)
+
+
+def plateau_mark(group: Group) -> str:
+    """'yes' when every seed's run ended at a plateau of its learning curve, 'no (k of n seeds)'
+    when some did not (or had too few evaluations to tell), 'no curve' without eval.every."""
+    reached = [_dig(r, "stop", "plateau_reached") if r.get("curve") else None for r in group.runs]
+    if not any(r.get("curve") for r in group.runs):
+        return "no curve"
+    missing = sum(v is not True for v in reached)
+    return "yes" if missing == 0 else f"no ({missing} of {len(reached)} seeds)"
+
+
+def _curve_values(run: dict[str, Any], main: dict[str, str], ap_set: str) -> dict[int, float]:
+    """{epoch: main figure} of one run's curve."""
+    out = {}
+    for p in run.get("curve") or []:
+        v = _dig(p, "ap", main["cls"], main["metric"], ap_set, main["difficulty"])
+        if v is not None:
+            out[int(p["epoch"])] = float(v)
+    return out
+
+
+def curves_table(groups: Sequence[Group], main: dict[str, str], ap_set: str) -> pd.DataFrame:
+    """One row per configuration: its learning curve (main figure averaged over the seeds at the
+    epochs they all evaluated), how long and how far it trained, and whether it plateaued."""
+    rows = []
+    for g in groups:
+        per_run = [_curve_values(r, main, ap_set) for r in g.runs]
+        common = sorted(set.intersection(*(set(c) for c in per_run))) if all(per_run) else []
+        points = " · ".join(f"{e}: {statistics.fmean(c[e] for c in per_run):.1f}" for e in common)
+        best = stat([max(c.values()) if c else None for c in per_run])
+        reasons: dict[str, int] = {}
+        for r in g.runs:
+            reason = _dig(r, "stop", "reason") or "-"
+            reasons[reason] = reasons.get(reason, 0) + 1
+        minutes = lambda k: stat([None if _dig(r, "train", k) is None else _dig(r, "train", k) / 60  # noqa: E731
+                                  for r in g.runs])
+        wall, cpu = minutes("train_wall_s"), minutes("train_cpu_s")
+        rows.append({"configuration": g.label, "seeds": len(g.runs),
+                     "evaluations": "/".join(str(len(r.get("curve") or [])) for r in g.runs),
+                     "epochs": "/".join(str(_dig(r, "train", "epochs")) for r in g.runs),
+                     "train_min": "-" if wall.mean is None else f"{wall.mean:.1f}",
+                     "train_CPU_min": "-" if cpu.mean is None else f"{cpu.mean:.1f}",
+                     "stopped": ", ".join(f"{k} x{v}" for k, v in sorted(reasons.items())),
+                     "plateau": plateau_mark(g), f"best {main['metric']} {main['difficulty']}": best.text(),
+                     f"curve (epoch: {main['cls']} {main['metric']} {main['difficulty']})": points or "-"})
+    return pd.DataFrame(rows)
 
 
 def _swept(overrides: Sequence[str]) -> dict[str, str]:
@@ -383,6 +436,9 @@ def build(results_dir: Path, ap_set: str = "R40", metrics: Sequence[str] = ("3d"
     tables["noise"] = (f"Which differences are real: {main['cls']} {main['metric']} {main['difficulty']} "
                        f"({ap_set}); real only when |A - B| exceeds both rows' noise half-widths combined",
                        noise_table(groups, main, ap_set))
+    tables["curves"] = (f"Learning curves: {main['cls']} {main['metric']} {main['difficulty']} ({ap_set}) on the val "
+                        f"split during training, mean over seeds; plateau: every seed's curve had stopped improving "
+                        f"beyond its bootstrap noise (bench.loop.curve)", curves_table(groups, main, ap_set))
     profiles = profile_table(results_dir)
     if not profiles.empty:
         tables["profiles"] = ("Profiles without training (python -m bench.profile; device as measured)", profiles)
@@ -493,6 +549,38 @@ def plot_ap_fps(lb: Leaderboard, path: Path, main: dict[str, str], ap_set: str) 
     return _save_figure(fig, ax, path)
 
 
+def plot_curves(lb: Leaderboard, path: Path, main: dict[str, str], ap_set: str) -> Path | None:
+    """The main figure against epoch and against training CPU minutes, one line per run (a row's
+    seeds share a colour; dashed: that run had not reached a plateau)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110, sharey=True)
+    drawn = 0
+    for i, g in enumerate(lb.groups):
+        for j, r in enumerate(g.runs):
+            pts = [p for p in r.get("curve") or []
+                   if _dig(p, "ap", main["cls"], main["metric"], ap_set, main["difficulty"]) is not None]
+            if not pts:
+                continue
+            y = [_dig(p, "ap", main["cls"], main["metric"], ap_set, main["difficulty"]) for p in pts]
+            style = "-" if _dig(r, "stop", "plateau_reached") is True else "--"
+            label = f"{g.label} ({plateau_mark(g)})" if j == 0 else None
+            for ax, key, scale in ((axes[0], "epoch", 1.0), (axes[1], "train_cpu_s", 1 / 60)):
+                ax.plot([p[key] * scale for p in pts], y, style, marker="o", ms=2, color=f"C{i % 10}", label=label)
+            drawn += 1
+    if not drawn:
+        plt.close(fig)
+        return None
+    axes[0].set_xlabel("epoch")
+    axes[1].set_xlabel("training CPU time (min, all cores)")
+    axes[0].set_ylabel(f"{main['cls']} {main['metric']} AP {main['difficulty']} ({ap_set}, %)")
+    axes[1].grid(alpha=0.3)
+    return _save_figure(fig, axes[0], path)
+
+
 # ----------------------------------------------------------------------------- outputs
 
 def write_all(lb: Leaderboard, out_dir: Path, title: str, command: str, main: dict[str, str], ap_set: str,
@@ -507,7 +595,8 @@ def write_all(lb: Leaderboard, out_dir: Path, title: str, command: str, main: di
         atomic_write_text(out_dir / "tables" / f"{name}.csv", df.to_csv(index=False))
     for key, p in (("recall_png", plot_recall(lb, out_dir / "recall_vs_k.png", recall["stage"], recall["metric"],
                                               recall["iou"])),
-                   ("ap_fps_png", plot_ap_fps(lb, out_dir / "ap_vs_fps.png", main, ap_set))):
+                   ("ap_fps_png", plot_ap_fps(lb, out_dir / "ap_vs_fps.png", main, ap_set)),
+                   ("curves_png", plot_curves(lb, out_dir / "curves.png", main, ap_set))):
         if p is not None:
             paths[key] = p
     return paths
