@@ -280,9 +280,8 @@ def curves_table(groups: Sequence[Group], main: dict[str, str], ap_set: str) -> 
         for r in g.runs:
             reason = _dig(r, "stop", "reason") or "-"
             reasons[reason] = reasons.get(reason, 0) + 1
-        minutes = lambda k: stat([None if _dig(r, "train", k) is None else _dig(r, "train", k) / 60  # noqa: E731
-                                  for r in g.runs])
-        wall, cpu = minutes("train_wall_s"), minutes("train_cpu_s")
+        wall, cpu = (stat([None if _dig(r, "train", k) is None else _dig(r, "train", k) / 60 for r in g.runs])
+                     for k in ("train_wall_s", "train_cpu_s"))
         rows.append({"configuration": g.label, "seeds": len(g.runs),
                      "evaluations": "/".join(str(len(r.get("curve") or [])) for r in g.runs),
                      "epochs": "/".join(str(_dig(r, "train", "epochs")) for r in g.runs),

@@ -19,9 +19,14 @@ Everything a run writes lies in ``<results_dir>/runs/<run_name>/`` (Hydra's own 
 log included; with ``-m`` Hydra also writes ``<results_dir>/runs/multirun.yaml``)::
 
     metrics.json       the run's record (schema: bench.loop.metrics)
-    checkpoints/       epoch_NNN.pt (+ interrupt.pt), latest.json
+    checkpoints/       epoch_NNN.pt (+ interrupt.pt), latest.json; best.pt, best.json with eval.every
     predictions/       val-split detections in KITTI label_2 format with score
     recall.csv, recall.png, pr_<metric>.png, bev/<frame>.png
+    curve.csv, curve.png   with eval.every=N: the val split scored during training (docs/learning_curves.md)
+
+``eval.every=N`` scores the val split after every N-th epoch as well (learning curve, best
+checkpoint); ``train.until_plateau=true`` stops when it has stopped improving beyond its bootstrap
+noise, or at ``train.max_epochs`` (:mod:`bench.loop.curve`).
 
 Bad input: an unknown group option or key fails at start listing the valid ones; a missing
 dataset names the path and the command that generates it; a NaN/inf loss stops the run naming

@@ -11,6 +11,7 @@ rank-aware wrapper (torchrun DDP) can reuse them:
 * :mod:`bench.loop.engine` - build detector / data / optimiser, train one epoch, predict;
 * :mod:`bench.loop.evaluate` - KITTI AP, RoI recall, prediction files, PR curves of a val pass;
 * :mod:`bench.loop.metrics` - the ``metrics.json`` schema and its writer;
+* :mod:`bench.loop.curve` - learning curves (``eval.every``), best checkpoint, the plateau rule;
 * :mod:`bench.loop.config` - run names, the seed-independent configuration key, key checks;
 * :mod:`bench.loop.plots` - precision-recall curves and BEV pictures.
 
