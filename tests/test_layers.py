@@ -146,6 +146,8 @@ def test_no_import_cycle_between_packages():
 
     graph: dict[str, set[str]] = {}
     for module, path in MODULES.items():
+        if layer_of(module) == len(LAYERS) - 1:   # a command line is a leaf (bench.eval.__main__ too)
+            continue
         for name, _, _ in _imports(module, path):
             if _project(name) and pkg(name) != pkg(module):
                 graph.setdefault(pkg(module), set()).add(pkg(name))

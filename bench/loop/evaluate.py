@@ -25,6 +25,7 @@ import pandas as pd
 import torch
 
 from bench import distributed as D
+from bench.eval import kitti_ap
 from bench.loop import checkpoint as ckpt
 from bench.loop import engine, plots
 from bench.loop.memory import PeakMemory
@@ -141,6 +142,18 @@ def evaluate_frames(frames: Sequence[tuple[str, Any, torch.Tensor]], dataset: An
             "fov_dropped_detections": dropped, "pr_curves": pr}
 
 
+def score_frames(frames: Sequence[tuple[str, Any, Any]], dataset: Any, class_names: Sequence[str], *,
+                 image_size: Sequence[int], fov_only: bool, bootstrap: int, seed: int, relaxed: bool,
+                 recall_ks: Sequence[int], recall_ious: Sequence[float]) -> dict[str, Any]:
+    """AP and RoI recall of predicted val ``frames`` as :func:`evaluate_frames`
+    computes them, without writing predictions, tables or plots (a point mid-training)."""
+    if not frames:
+        raise ValueError("no val frames to evaluate (is the val split empty?)")
+    gts, preds, _ = to_kitti_predictions(frames, dataset, class_names, image_size, fov_only)
+    ap = kitti_ap.evaluate(gts, preds, classes=tuple(class_names), relaxed=relaxed, bootstrap=bootstrap, seed=seed)
+    return {"ap": ap, "recall": recall_block(recall_tables(frames, recall_ks, recall_ious), recall_ks, recall_ious)}
+
+
 def _predictor(model: torch.nn.Module, precision: str, bf16_stages: Sequence[str]) -> torch.nn.Module:
     """What the val split is predicted with: the model itself in fp32, models.inference's fast
     path under bf16 autocast for ``eval.precision=bf16`` (AP of the deployed low-precision form)."""
@@ -167,6 +180,44 @@ def _speed_runner(model: torch.nn.Module, predictor: torch.nn.Module, fast_path:
         return model
 
 
+def _predict_val(cfg: DictConfig, predictor: torch.nn.Module, val_ds: Any, device: str, stop: StopRequest | None,
+                 ctx: D.DistContext) -> list[tuple[str, Any, torch.Tensor]]:
+    """The first ``eval.max_frames`` val frames predicted (engine.predict_dataset's tuples); under
+    torchrun each rank predicts its share and every rank gets them all, once each, in dataset order."""
+    e = cfg.eval
+    loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
+                                epoch=0, rank=ctx.rank, world_size=ctx.world_size,
+                                limit=e.max_frames if ctx.distributed else None)
+    frames = engine.predict_dataset(predictor, loader, device, progress=cfg.train.progress and ctx.is_main,
+                                    max_frames=None if ctx.distributed else e.max_frames, stop=stop)
+    if ctx.distributed:  # each frame once (the shards' padding repeats some), in dataset order
+        order = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
+        frames = D.gather_by_key(frames, key=lambda f: order[f[0]], ctx=ctx)
+    return frames
+
+
+def score_val(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, ckpt_dir: Path,
+              stop: StopRequest | None = None, ctx: D.DistContext | None = None) -> dict[str, Any] | None:
+    """A learning-curve point's scores: the val split predicted and scored as
+    :func:`evaluate_detector` does it (same predictor, frames and bootstrap seed), without files,
+    plots or timing.
+
+    Returns {"ap", "recall"} on the main rank, None on the others (every rank must call it under
+    torchrun). Raises :class:`Interrupted` on a stop request (resume evaluates again).
+    """
+    ctx = ctx or D.DistContext(device=device)
+    e = cfg.eval
+    predictor = _predictor(model, str(e.get("precision", "fp32")), tuple(e.get("bf16_stages", DEFAULT_BF16_STAGES)))
+    frames = _predict_val(cfg, predictor, val_ds, device, stop, ctx)
+    if stop is not None and stop.requested:
+        raise Interrupted(stop.signum or 2, str(ckpt.latest(ckpt_dir)))
+    if not ctx.is_main:
+        return None
+    return score_frames(frames, val_ds, list(cfg.dataset.class_names), image_size=e.image_size, fov_only=e.fov_only,
+                        bootstrap=e.bootstrap, seed=cfg.seed, relaxed=e.relaxed, recall_ks=e.recall_ks,
+                        recall_ious=e.recall_ious)
+
+
 def evaluate_detector(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, run_dir: Path,
                       stop: StopRequest | None = None, ctx: D.DistContext | None = None) -> dict[str, Any] | None:
     """The one evaluation of a detector: predict the val split, score it (:func:`evaluate_frames`),
@@ -183,15 +234,8 @@ def evaluate_detector(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, devi
     e = cfg.eval
     precision = str(e.get("precision", "fp32"))
     predictor = _predictor(model, precision, tuple(e.get("bf16_stages", DEFAULT_BF16_STAGES)))
-    loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
-                                epoch=0, rank=ctx.rank, world_size=ctx.world_size,
-                                limit=e.max_frames if ctx.distributed else None)
     with PeakMemory(device) as mem:
-        frames = engine.predict_dataset(predictor, loader, device, progress=cfg.train.progress and ctx.is_main,
-                                        max_frames=None if ctx.distributed else e.max_frames, stop=stop)
-    if ctx.distributed:  # each frame once (the shards' padding repeats some), in dataset order
-        order = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
-        frames = D.gather_by_key(frames, key=lambda f: order[f[0]], ctx=ctx)
+        frames = _predict_val(cfg, predictor, val_ds, device, stop, ctx)
     if stop is not None and stop.requested:  # the weights are in the last checkpoint: resume re-evaluates
         raise Interrupted(stop.signum or 2, str(ckpt.latest(run_dir / "checkpoints")))
     if not ctx.is_main:
