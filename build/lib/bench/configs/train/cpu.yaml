@@ -1,0 +1,33 @@
+# @package _global_
+# The default schedule, sized for a 2-core CPU: model=pointpillars_cpu on the default synthetic
+# set (600 train frames) takes 5 x 150 = 750 steps of batch 4. Measured on the (shared, noisy)
+# development machine: ~1.3 CPU-s per step single-threaded, so ~10 min of training on 2 quiet
+# cores, which with generation and evaluation aims at the 15-minute main job.
+# AdamW + one-cycle as OpenPCDet's adam_onecycle (lr 0.003, wd 0.01, moms 0.95/0.85,
+# pct_start 0.4, div_factor 10), gradient norm clipped at 10.
+train:
+  name: cpu
+  epochs: 5
+  batch_size: 4
+  num_workers: 1                # one loader process: the two cores go to the network
+  drop_last: true
+  max_batches_per_epoch: null   # cap batches per epoch (null = the whole train split)
+  lr: 0.003
+  weight_decay: 0.01
+  betas: [0.95, 0.99]
+  moms: [0.95, 0.85]
+  pct_start: 0.4
+  div_factor: 10.0
+  final_div_factor: 10000.0
+  grad_clip: 10.0
+  amp: true                     # mixed precision on CUDA only (ignored on CPU)
+  amp_dtype: float16            # float16 (with a GradScaler) | bfloat16
+  keep_checkpoints: 2
+  # Stop at a plateau of the learning curve (needs eval.every; docs/learning_curves.md): when the
+  # last `patience` evaluations of eval.metric are no better than the earlier best by more than its
+  # bootstrap 95 % half-width (or plateau_min_delta AP points, the larger), or at max_epochs.
+  until_plateau: false
+  max_epochs: null              # with until_plateau: the cap and the schedule's length (null = epochs)
+  patience: 3
+  plateau_min_delta: 0.0
+  progress: true

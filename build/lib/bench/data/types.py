@@ -1,0 +1,78 @@
+"""Data contracts of the data layer.
+
+:class:`KittiObjects` is one label file (KITTI camera frame, as the devkit reads it);
+:class:`Sample` and :class:`Batch` are what the training loop feeds a detector (LiDAR frame).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from torch import Tensor
+
+CLASS_NAMES = ("Car", "Pedestrian", "Cyclist")
+"""The evaluated classes, in label-index order."""
+
+
+@dataclass
+class KittiObjects:
+    """The objects of one frame as a KITTI ``label_2`` file lists them (struct of arrays, K rows).
+
+    name:       (K,) str, e.g. 'Car', 'Van', 'DontCare'.
+    truncated:  (K,) float in [0, 1].
+    occluded:   (K,) int, 0 visible .. 3 unknown.
+    alpha:      (K,) float observation angle, radians.
+    bbox:       (K, 4) float 2D box (left, top, right, bottom), pixels.
+    dimensions: (K, 3) float (h, w, l), metres.
+    location:   (K, 3) float bottom centre in the rectified camera frame, metres.
+    rotation_y: (K,) float, radians.
+    score:      (K,) float, only for predictions (None for ground truth).
+    """
+
+    name: np.ndarray
+    truncated: np.ndarray
+    occluded: np.ndarray
+    alpha: np.ndarray
+    bbox: np.ndarray
+    dimensions: np.ndarray
+    location: np.ndarray
+    rotation_y: np.ndarray
+    score: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.name)
+
+
+@dataclass
+class Sample:
+    """One training frame in the LiDAR frame.
+
+    points:     (N, 4) float32 x, y, z, reflectance.
+    boxes:      (M, 7) float32 LiDAR boxes of the evaluated classes.
+    labels:     (M,) int64 index into ``CLASS_NAMES``.
+    difficulty: (M,) int64 0 easy, 1 moderate, 2 hard, -1 none of them.
+    """
+
+    frame_id: str
+    points: Tensor
+    boxes: Tensor
+    labels: Tensor
+    difficulty: Tensor
+
+
+@dataclass
+class Batch:
+    """A collated batch: lists keep each frame's variable-sized cloud and boxes."""
+
+    frame_ids: list[str]
+    points: list[Tensor]
+    boxes: list[Tensor]
+    labels: list[Tensor]
+    difficulty: list[Tensor] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def to(self, device) -> "Batch":
+        return Batch(self.frame_ids, [p.to(device) for p in self.points], [b.to(device) for b in self.boxes],
+                     [l.to(device) for l in self.labels], [d.to(device) for d in self.difficulty])

@@ -1,0 +1,88 @@
+"""Memory and speed of a detector without training (``python -m bench.profile``, :func:`bench.api.profile`): random weights (seeded) or a checkpoint,
+synthetic frames (simulated with :mod:`bench.synth`, hdl64) or real ``.bin`` clouds. Writes
+``<results_dir>/profile/<run_name>/profile.json`` (atomically)::
+
+    {"schema_version": 1, "model", "device", "precision", "checkpoint", "frames": {"source",
+     "count", "points_per_frame"}, "git", "config",
+     "memory": {"inference": PeakMemory block},  "speed": speed block}
+
+with the same ``memory`` and ``speed`` blocks as a training run's metrics.json
+(:mod:`bench.loop.metrics`; protocol in :mod:`bench.loop.timing`). ``precision=bf16`` and
+``fast_path`` use :class:`models.inference.InferenceDetector` (BN folding, channels-last,
+bf16 autocast).
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+from hydra.utils import to_absolute_path
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from bench.data.kitti import read_points
+from bench.io_atomic import atomic_write_json
+from bench.loop import engine, metrics, seeding
+from bench.loop.checkpoint import load_weights
+from bench.loop.memory import PeakMemory
+from bench.loop.timing import count_parameters, measure_speed
+from bench.synth.generate import simulate_frame
+from bench.synth.sensors import get_sensor
+from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
+
+log = logging.getLogger("bench.profile")
+
+
+def load_clouds(points: str | Sequence[str] | None, synthetic: DictConfig | dict,
+                point_cloud_range: Sequence[float]) -> tuple[list[torch.Tensor], str]:
+    """The clouds to time, each (N, 4) float32, and where they come from.
+
+    Real files are read with :func:`bench.data.kitti.read_points` (errors name the file); no
+    cropping is applied (the voxelizer drops what is out of range, as in deployment).
+    """
+    if points:
+        paths = [points] if isinstance(points, str) else list(points)
+        clouds = []
+        for p in paths:
+            path = Path(to_absolute_path(str(p)))
+            if not path.is_file():
+                raise FileNotFoundError(f"points={p}: {path} does not exist (give a KITTI velodyne .bin)")
+            clouds.append(torch.from_numpy(read_points(path)))
+        return clouds, "files: " + ", ".join(map(str, paths))
+    sensor = get_sensor(str(synthetic["sensor"]))
+    clouds = [torch.from_numpy(simulate_frame(i, sensor, seed=int(synthetic["seed"])).scan.points[:, :4].copy())
+              for i in range(int(synthetic["frames"]))]
+    return clouds, f"synthetic: bench.synth {synthetic['sensor']} seed {synthetic['seed']}"
+
+
+def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
+    """Build, optionally load, time and measure the detector; returns the profile record."""
+    device = engine.resolve_device(cfg.device)
+    if cfg.precision not in ("fp32", "bf16"):
+        raise ValueError(f"precision={cfg.precision!r}: valid choices are fp32, bf16")
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    seeding.seed_everything(int(cfg.seed))
+    model = engine.build_detector(cfg.model)
+    source_ckpt = load_weights(model, to_absolute_path(str(cfg.checkpoint))) if cfg.checkpoint else "random weights (seed %d)" % cfg.seed
+    model = model.to(device).eval()
+    params = count_parameters(model)
+    points = OmegaConf.to_container(cfg.points) if isinstance(cfg.points, ListConfig) else cfg.points
+    clouds, source = load_clouds(points, cfg.synthetic, list(cfg.model.point_cloud_range))
+    clouds = [c.to(device) for c in clouds]
+    runner: torch.nn.Module = model
+    if cfg.fast_path or cfg.precision != "fp32":
+        runner = InferenceDetector(model, precision=cfg.precision,
+                                   bf16_stages=tuple(cfg.get("bf16_stages", DEFAULT_BF16_STAGES)))
+    with PeakMemory(device) as mem:
+        speed = measure_speed(runner, clouds, device, warmup=int(cfg.warmup), iterations=int(cfg.iterations),
+                              precision=str(cfg.precision), params=params)
+    record = {"schema_version": metrics.SCHEMA_VERSION, "model": cfg.model.name, "device": device,
+              "precision": cfg.precision, "checkpoint": source_ckpt,
+              "frames": {"source": source, "count": len(clouds), "points_per_frame": [int(c.shape[0]) for c in clouds]},
+              "git": metrics.git_info(), "created_at": metrics.utc_now(),
+              "config": OmegaConf.to_container(cfg, resolve=True),
+              "memory": {"inference": mem.as_dict()}, "speed": speed}
+    atomic_write_json(out_dir / "profile.json", record)
+    return record

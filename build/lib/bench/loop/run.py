@@ -1,0 +1,393 @@
+"""One run of the loop: build, train (or resume), evaluate, and keep ``metrics.json`` current.
+
+:func:`train_and_evaluate` is what ``python -m bench.train`` and :func:`bench.api.train` run.
+Everything a run writes lies in its run folder::
+
+    metrics.json       the run's record (schema: bench.loop.metrics)
+    checkpoints/       epoch_NNN.pt (+ interrupt.pt), latest.json; best.pt, best.json with eval.every
+    predictions/       val-split detections in KITTI label_2 format with score
+    recall.csv, recall.png, pr_<metric>.png, bev/<frame>.png
+    curve.csv, curve.png   with eval.every=N: the val split scored during training (docs/learning_curves.md)
+
+``eval.every=N`` scores the val split after every N-th epoch as well (learning curve, best
+checkpoint); ``train.until_plateau=true`` stops when it has stopped improving beyond its bootstrap
+noise, or at ``train.max_epochs`` (:mod:`bench.loop.curve`).
+
+Under torchrun (DDP: gloo on CPU, NCCL on CUDA) ``train.batch_size`` is the global batch, split
+evenly over the ranks; rank 0 alone logs, checkpoints and writes results; val frames are split
+over the ranks and gathered so each is scored once (see :mod:`bench.distributed`).
+
+Bad input: a missing dataset names the path and the command that generates it; a NaN/inf loss
+stops the run naming the iteration (the last good checkpoint stays); SIGINT/SIGTERM checkpoint
+and exit with status "interrupted", and ``resume=true`` continues it to the same result as an
+uninterrupted run on CPU.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from bench import distributed as D
+from bench.loop import checkpoint as ckpt
+from bench.loop import engine, metrics, seeding
+from bench.loop.config import config_group_key, group_label
+from bench.loop.curve import LearningCurve, cpu_seconds, make_point
+from bench.loop.curve import Settings as CurveSettings
+from bench.loop.evaluate import evaluate_detector, score_val
+from bench.loop.memory import PeakMemory
+from bench.loop.signals import Interrupted, StopRequest
+
+log = logging.getLogger("bench.train")
+
+# Files and folders a fresh (non-resumed) run clears from a previous run of the same name.
+_RUN_ARTIFACTS = ("metrics.json", "checkpoints", "predictions", "bev", "recall.csv", "recall.png",
+                  "pr_3d.png", "pr_bev.png", "curve.csv", "curve.png")
+
+
+def _clear_previous(run_dir: Path) -> None:
+    for name in _RUN_ARTIFACTS:
+        p = run_dir / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def _amp_dtype(name: str) -> torch.dtype:
+    try:
+        return {"float16": torch.float16, "bfloat16": torch.bfloat16}[name]
+    except KeyError:
+        raise ValueError(f"train.amp_dtype={name!r}: valid choices are float16, bfloat16") from None
+
+
+def per_rank_batch(batch_size: int, ctx: D.DistContext) -> int:
+    """``train.batch_size`` is the global batch: each of ``world_size`` ranks takes an equal share."""
+    if batch_size % ctx.world_size:
+        raise ValueError(f"train.batch_size={batch_size} is the global batch and must divide among the "
+                         f"{ctx.world_size} ranks (torchrun --nproc_per_node x nodes); use a multiple of "
+                         f"{ctx.world_size}")
+    return batch_size // ctx.world_size
+
+
+def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckpt_dir: Path,
+        config_key: str, stop: StopRequest, ctx: D.DistContext | None = None,
+        score: Callable[[], dict[str, Any] | None] | None = None, curve: LearningCurve | None = None,
+        publish: Callable[[LearningCurve], None] | None = None) -> dict[str, Any]:
+    """The training phase: epochs of :func:`engine.train_one_epoch` with a checkpoint after each.
+
+    Learning curve (:mod:`bench.loop.curve`): with ``eval.every=N`` and a ``score`` function
+    (:func:`bench.loop.evaluate.score_val`; every rank calls it) the val split is scored after
+    every N-th epoch but the last; each point goes into ``curve`` (restored from and saved in the
+    checkpoints), the best one's weights into ``checkpoints/best.pt``, and ``publish(curve)`` runs
+    on the main rank. With ``train.until_plateau`` training stops at the first plateau, else at
+    ``train.max_epochs``.
+
+    Resumes from ``ckpt_dir`` when ``cfg.resume`` and a checkpoint exist. Returns the ``train``
+    block of metrics.json. Raises :class:`Interrupted` on SIGINT/SIGTERM (after a checkpoint) and
+    :class:`engine.NonFiniteLoss` on a NaN/inf loss.
+
+    Under torchrun (``ctx.distributed``) every rank runs this with its share of each global batch
+    (``train.batch_size / world_size`` frames from the single-process order) and the loss behind
+    DDP; only the main rank writes checkpoints, and every rank resumes from them.
+    """
+    ctx = ctx or D.DistContext(device=device)
+    t = cfg.train
+    lc = curve if curve is not None else LearningCurve(CurveSettings.from_config(cfg))
+    cap = lc.settings.max_epochs
+    local_batch = per_rank_batch(int(t.batch_size), ctx)
+    loss_fn = D.wrap_ddp(model, ctx)
+    per_epoch = engine.batches_per_epoch(len(train_ds), t.batch_size, t.drop_last, t.max_batches_per_epoch)
+    if per_epoch < 1:
+        raise ValueError(f"the train split ({cfg.dataset.train_split}) has {len(train_ds)} frames: no full batch of "
+                         f"train.batch_size={t.batch_size} (drop_last={t.drop_last}); lower the batch size")
+    optimizer, scheduler = engine.build_optimizer(
+        model, lr=t.lr, weight_decay=t.weight_decay, total_steps=cap * per_epoch, betas=t.betas,
+        pct_start=t.pct_start, div_factor=t.div_factor, final_div_factor=t.final_div_factor, moms=t.moms)
+    use_amp = bool(t.amp) and device.startswith("cuda")
+    amp_dtype = _amp_dtype(t.amp_dtype)
+    scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
+
+    pos, history, resume_rng, resume_sums, resumed_from = ckpt.Position(), [], None, None, None
+    latest = ckpt.latest(ckpt_dir) if cfg.resume else None
+    if latest is not None:
+        state = ckpt.load(latest)
+        if state["meta"]["config_key"] != config_key or state["meta"]["seed"] != cfg.seed:
+            raise RuntimeError(f"{latest} was written by another configuration (key {state['meta']['config_key']}, "
+                               f"seed {state['meta']['seed']}; this run: {config_key}, seed {cfg.seed}); resume "
+                               f"continues the same run only - use another run_name or resume=false")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        if scaler is not None and state.get("scaler"):
+            scaler.load_state_dict(state["scaler"])
+        pos = ckpt.Position(state["epoch"], state["batch"], state["step"])
+        history = list(state.get("loss_history", []))
+        lc.load_state(state.get("curve"))
+        rngs = state.get("rng_ranks") or [state["rng"]]
+        resume_rng = (rngs[ctx.rank] if len(rngs) == ctx.world_size else rngs[0]) if pos.batch else None
+        resume_sums = state.get("epoch_sums") if pos.batch else None
+        resumed_from = {"epoch": pos.epoch, "batch": pos.batch, "step": pos.step, "file": latest.name}
+        log.info("resuming from %s: %d epoch(s) and %d batch(es) done, step %d", latest, pos.epoch, pos.batch, pos.step)
+    elif cfg.resume:
+        log.info("resume=true but %s holds no checkpoint: starting fresh", ckpt_dir)
+
+    def state_dict(epoch_sums: dict[str, float] | None = None) -> dict[str, Any]:
+        # Each rank's RNG state: a mid-epoch resume with the same world size restores every
+        # rank's own, so anything that samples during training continues as if uninterrupted.
+        # A collective: all ranks call it.
+        rngs = D.gather_objects(seeding.rng_state(), ctx)
+        return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict() if scaler else None,
+                "rng": rngs[0], "rng_ranks": rngs if ctx.distributed else None, "loss_history": list(history),
+                "epoch_sums": epoch_sums, "world_size": ctx.world_size, "curve": lc.state(),
+                "meta": {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key}}
+
+    def save(state: dict[str, Any], position: ckpt.Position) -> Path:
+        """Rank 0 writes; the others only learn the path (they hold the same weights)."""
+        if ctx.is_main:
+            return ckpt.save(ckpt_dir, state, position, keep=t.keep_checkpoints)
+        return ckpt_dir / (f"epoch_{position.epoch:03d}.pt" if position.batch == 0 else "interrupt.pt")
+
+    def evaluate_now(epochs_done: int, step: int) -> bool:
+        """Score the val split and add the point (best checkpoint, publish); True, on every rank,
+        when ``until_plateau`` and the curve has reached a plateau."""
+        t0 = time.perf_counter()
+        scored = score()
+        lc.clock.eval_wall_s += time.perf_counter() - t0
+        reached = False
+        if ctx.is_main:
+            i = epochs_done - 1
+            losses = lc.parts_history[i] if len(lc.parts_history) == len(history) else {"loss": history[i]}
+            point = make_point(epochs_done, step, lc.clock, losses, scored, lc.settings.key, time.perf_counter() - t0)
+            if lc.add(point):
+                ckpt.save_best(ckpt_dir, {"model": model.state_dict(), "meta": state_dict_meta},
+                               {"epoch": epochs_done, "step": step, "metric": lc.settings.key.name,
+                                "value": point["metric"], "interval": point["metric_interval"]})
+            verdict = lc.verdict()
+            log.info("epoch %d: %s = %.2f; %s", epochs_done, lc.settings.key.name, point["metric"], verdict.detail)
+            if publish is not None:
+                publish(lc)
+            reached = lc.settings.until_plateau and verdict.reached is True
+        return D.broadcast_flag(reached, ctx)
+
+    state_dict_meta = {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key}
+    t_start, step = time.perf_counter(), pos.step
+    at_plateau = False
+    if score is not None and pos.batch == 0 and pos.epoch > 0:
+        # An epoch's checkpoint is written before its evaluation: one that did not finish is done
+        # now (same weights, same result); a run that had stopped at a plateau stops again.
+        if lc.settings.due(pos.epoch) and not lc.evaluated(pos.epoch):
+            at_plateau = evaluate_now(pos.epoch, step)
+        elif lc.settings.until_plateau and ctx.is_main:
+            at_plateau = lc.verdict().reached is True
+        at_plateau = D.broadcast_flag(at_plateau, ctx)
+    epochs_done = pos.epoch
+    for epoch in range(pos.epoch, cap):
+        if at_plateau:
+            break
+        start_batch = pos.batch if epoch == pos.epoch else 0
+        seeding.seed_everything(seeding.epoch_seed(cfg.seed, epoch))
+        loader = engine.make_loader(train_ds, local_batch, shuffle=True, num_workers=t.num_workers,
+                                    seed=cfg.seed, epoch=epoch, start_batch=start_batch, drop_last=t.drop_last,
+                                    rank=ctx.rank, world_size=ctx.world_size)
+        wall0, cpu0 = time.perf_counter(), cpu_seconds()
+        res = engine.train_one_epoch(
+            model, loader, optimizer, scheduler, device=device, epoch=epoch, num_batches=per_epoch, step=step,
+            start_batch=start_batch, resume_rng=resume_rng if start_batch else None, grad_clip=t.grad_clip,
+            amp=use_amp, amp_dtype=amp_dtype, scaler=scaler, stop=stop, progress=t.progress and ctx.is_main,
+            sums=resume_sums if start_batch else None, loss_fn=loss_fn,
+            desc=f"epoch {epoch + 1}/{cap}")
+        step = res.step
+        lc.clock.train_wall_s += time.perf_counter() - wall0
+        lc.clock.train_cpu_s += D.mean_over_ranks({"cpu": cpu_seconds() - cpu0}, ctx)["cpu"] * ctx.world_size
+        if ctx.distributed:  # the global batch's loss (rank 0 alone saw half of it)
+            res.sums = D.mean_over_ranks(res.sums, ctx)
+            n = max(1, res.batches_done)
+            res.parts = {k: v / n for k, v in res.sums.items()}
+            res.mean_loss = res.parts.get("loss", float("nan"))
+        if res.stopped:
+            path = save(state_dict(res.sums), ckpt.Position(epoch, res.batches_done, step))
+            raise Interrupted(stop.signum or 2, str(path))
+        history.append(res.mean_loss)
+        lc.parts_history.append(dict(res.parts))
+        epochs_done = epoch + 1
+        path = save(state_dict(), ckpt.Position(epoch + 1, 0, step))
+        terms = " ".join(f"{k}={v:.3f}" for k, v in res.parts.items() if k != "loss")
+        log.info("epoch %d/%d: loss %.4f (%s) %.1f frames/s; checkpoint %s", epoch + 1, cap, res.mean_loss,
+                 terms, res.frames * ctx.world_size / max(res.seconds, 1e-9), path.name)
+        if stop.requested:
+            raise Interrupted(stop.signum or 2, str(path))
+        if score is not None and lc.settings.due(epoch + 1):
+            at_plateau = evaluate_now(epoch + 1, step)
+    skipped = getattr(train_ds, "skipped", None)
+    if skipped and any(skipped.values()):
+        log.warning("train split: skipped while reading (counted, see metrics.json train.skipped_frames): %s", skipped)
+    return {"epochs": epochs_done, "max_epochs": cap, "stopped_at_plateau": at_plateau, **lc.clock.as_dict(),
+            "iterations": step, "batch_size": t.batch_size, "iters_per_epoch": per_epoch,
+            "world_size": ctx.world_size, "per_rank_batch_size": local_batch,
+            "sync_bn": bool(ctx.distributed and cfg.dist.sync_bn),
+            "loss_history": history, "final_loss": history[-1] if history else None,
+            "time_s": time.perf_counter() - t_start, "resumed_from": resumed_from,
+            "skipped_frames": skipped}
+
+
+def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = (),
+                       experiment: str | None = None, command: Sequence[str] | None = None) -> dict[str, Any]:
+    """One run: build, train (or resume), evaluate, and keep ``run_dir/metrics.json`` current.
+
+    Returns the final metrics record. Re-raises any failure after recording it as ``failed``
+    (so a multirun marks the job failed and goes on); :class:`Interrupted` after recording
+    ``interrupted``. Under torchrun every rank calls this; only the main rank (rank 0) clears,
+    writes or records anything in ``run_dir``.
+    """
+    device = engine.resolve_device(cfg.device)
+    # Joined first: too few GPUs for the ranks asked for fails here, before anything is written.
+    ctx = D.init(device, timeout_s=float(cfg.dist.timeout_s))
+    device = ctx.device
+    main = ctx.is_main
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if not cfg.resume:
+            _clear_previous(run_dir)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    key = config_group_key(resolved)
+    command = list(command) if command is not None else ["python", "-m", "bench.train", *overrides]
+    record = metrics.new_record(
+        run_name=cfg.run_name, run_dir=str(run_dir), command=command,
+        overrides=list(overrides), group=group_label(cfg.model.name, cfg.dataset.name, overrides), config_key=key,
+        experiment=experiment, model=cfg.model.name, dataset=cfg.dataset.name, seed=int(cfg.seed), device=None,
+        git=metrics.git_info() if main else None, config=resolved, val_frames=None, fov_dropped_detections=None)
+    out = run_dir / "metrics.json"
+    write = (lambda: metrics.write(out, record)) if main else (lambda: None)
+    write()
+    t0 = time.perf_counter()
+    raw_stop, stack = StopRequest(), contextlib.ExitStack()
+    stop = D.AgreedStop(raw_stop, ctx) if ctx.distributed else raw_stop
+    try:
+        record["device"] = device
+        if cfg.threads:
+            torch.set_num_threads(int(cfg.threads))
+        seeding.seed_everything(int(cfg.seed))
+        seeding.make_deterministic(device)
+        stack.enter_context(raw_stop)
+        lc = LearningCurve(CurveSettings.from_config(cfg))  # its keys fail here, before any work
+        train_ds, val_ds = _build_datasets(cfg, ctx)
+        model = engine.build_detector(cfg.model)
+        if ctx.distributed and cfg.dist.sync_bn:
+            model = D.sync_batchnorm(model, device)
+        model = model.to(device)
+        ckpt_dir = run_dir / "checkpoints"
+
+        def publish(curve: LearningCurve) -> None:  # each point as it comes: long runs show progress
+            record["curve"] = list(curve.points)
+            _write_curve_files(cfg, curve, run_dir)
+            write()
+
+        score = (lambda: score_val(cfg, model, val_ds, device, ckpt_dir, stop, ctx)) if lc.settings.every else None
+        with PeakMemory(device) as train_mem:
+            record["train"] = fit(cfg, model, train_ds, device, ckpt_dir, key, stop, ctx, score=score, curve=lc,
+                                  publish=publish)
+        record["memory"] = {"train": train_mem.as_dict(), "inference": None}
+        write()
+        model = D.revert_sync_batchnorm(model)  # evaluation and timing use the plain layers
+        t_eval = time.perf_counter()
+        ev = evaluate_detector(cfg, model, val_ds, device, run_dir, stop, ctx)
+        if ev is not None:
+            record["memory"]["inference"] = ev.pop("inference_memory")
+            record.update(ev)
+            record["artifacts"]["checkpoint"] = str(ckpt.latest(ckpt_dir).relative_to(run_dir))
+            record.update(_finish_curve(cfg, lc, record, model, run_dir, time.perf_counter() - t_eval))
+        record["status"] = "completed"
+    except Interrupted as e:
+        record["status"], record["error"] = "interrupted", metrics.error_block(e)
+        raise
+    except BaseException as e:  # noqa: BLE001 - recorded, then re-raised unchanged
+        record["status"], record["error"] = ("interrupted" if isinstance(e, KeyboardInterrupt) else "failed",
+                                             metrics.error_block(e))
+        if ctx.distributed:  # torchrun interleaves the ranks' output: say whose error this is
+            print(f"[rank {ctx.rank}/{ctx.world_size}] {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+        raise
+    finally:
+        record["finished_at"], record["wall_time_s"] = metrics.utc_now(), time.perf_counter() - t0
+        write()
+        stack.close()
+        D.shutdown()
+    return record
+
+
+def _write_curve_files(cfg: DictConfig, lc: LearningCurve, run_dir: Path) -> dict[str, str]:
+    """curve.csv and curve.png of the points so far; returns their artifact entries."""
+    from bench.loop import curve as C
+
+    out = {"curve_csv": str(C.write_csv(run_dir / "curve.csv", lc.points).relative_to(run_dir))}
+    best = lc.best()
+    try:
+        png = C.plot(run_dir / "curve.png", lc.points, lc.settings.key, best_epoch=best["epoch"] if best else None,
+                     title=f"{cfg.model.name} on {cfg.dataset.name}, seed {cfg.seed}: val AP during training")
+        if png is not None:
+            out["curve_png"] = str(png.relative_to(run_dir))
+    except Exception as e:  # noqa: BLE001 - a plot must never cost a run its metrics
+        log.warning("learning-curve plot unavailable (%s: %s); curve.csv has the numbers", type(e).__name__, e)
+    return out
+
+
+def _finish_curve(cfg: DictConfig, lc: LearningCurve, record: dict[str, Any], model: torch.nn.Module,
+                  run_dir: Path, eval_s: float) -> dict[str, Any]:
+    """The final evaluation as the curve's last point, then the ``curve``, ``best`` and ``stop``
+    blocks of metrics.json (bench.loop.metrics) and the curve files."""
+    tr, s = record["train"], lc.settings
+    epochs = int(tr["epochs"])
+    if s.until_plateau:
+        reason = "plateau" if tr["stopped_at_plateau"] else "max_epochs"
+    else:
+        reason = "epochs"
+    stop = {"reason": reason, "epochs": epochs, "max_epochs": s.max_epochs, "until_plateau": s.until_plateau,
+            "metric": s.key.name, "patience": s.patience, "plateau_reached": None,
+            "detail": "no evaluation during training (eval.every=null): the plateau is not known"}
+    if s.every is None:
+        return {"curve": None, "best": None, "stop": stop}
+    if not lc.evaluated(epochs):
+        losses = lc.parts_history[-1] if len(lc.parts_history) == len(tr["loss_history"]) \
+            else {"loss": tr["final_loss"]}
+        lc.clock.eval_wall_s += eval_s
+        point = make_point(epochs, tr["iterations"], lc.clock, losses, record, s.key, eval_s)
+        if lc.add(point):
+            ckpt.save_best(run_dir / "checkpoints", {"model": model.state_dict(), "meta": {
+                "model": cfg.model.name, "seed": cfg.seed, "config_key": record["config_key"]}},
+                {"epoch": epochs, "step": tr["iterations"], "metric": s.key.name, "value": point["metric"],
+                 "interval": point["metric_interval"]})
+    verdict = lc.verdict()
+    stop.update(plateau_reached=verdict.reached, detail=verdict.detail)
+    best = lc.best()
+    record["artifacts"].update(_write_curve_files(cfg, lc, run_dir))
+    record["artifacts"]["best_checkpoint"] = "checkpoints/best.pt"
+    log.info("stopped (%s) after %d epoch(s): %s", reason, epochs, verdict.detail)
+    return {"curve": list(lc.points), "stop": stop,
+            "best": {"metric": s.key.name, "epoch": best["epoch"], "step": best["step"], "value": best["metric"],
+                     "interval": best["metric_interval"], "file": "checkpoints/best.pt"}}
+
+
+def _build_datasets(cfg: DictConfig, ctx: D.DistContext) -> tuple[Any, Any]:
+    """Train and val datasets; under torchrun the main rank builds first (it may generate the
+    synthetic data on first use) while the others wait, so no two ranks generate at once."""
+    def build() -> tuple[Any, Any]:
+        return (engine.build_dataset(cfg.dataset, cfg.dataset.train_split, cfg.model.point_cloud_range, train=True,
+                                     seed=int(cfg.seed)),
+                engine.build_dataset(cfg.dataset, cfg.dataset.val_split, cfg.model.point_cloud_range, train=False))
+
+    if ctx.is_main:
+        built = build()
+        D.barrier(ctx)
+        return built
+    D.barrier(ctx)
+    return build()
+
+

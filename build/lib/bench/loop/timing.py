@@ -1,0 +1,163 @@
+"""Inference speed at batch 1: end-to-end latency, per-stage breakdown, parameters and FLOPs.
+
+Protocol (:func:`measure_speed`): the detector in eval mode under ``torch.inference_mode``; frames
+are fed one at a time (batch 1), cycling through the given clouds; ``warmup`` frames first are
+not timed; each timed frame is bracketed by a device synchronisation (``torch.cuda.synchronize``
+on CUDA; a no-op on CPU) so the clock measures finished work. Two passes:
+
+* end to end: ``detector.predict([points])`` per frame -> ``latency_ms`` median / p90 / mean and
+  ``fps = 1000 / median``;
+* by stage: voxelize (``detector.voxelizer``), encode (``encoder``), backbone, head (``head``
+  forward) and postprocess (``head.decode`` + ``postprocess``: top-K, NMS), each closed by a
+  synchronisation -> ``stages_ms`` medians. A :class:`models.inference.InferenceDetector` (BN
+  folding, channels-last, optional bf16) is timed through its own stage methods
+  (``fast_path: true`` in the block). The stage medians add up to about the end-to-end
+  median (the extra synchronisations cost a little on CUDA).
+
+FLOPs (:func:`count_flops`) come from ``torch.utils.flop_counter.FlopCounterMode`` over one
+forward up to the head. It counts aten matmul/conv ops; it does not see spconv's sparse
+convolutions (custom kernels), so for a detector with an spconv middle the figure is a lower
+bound and ``flops_note`` says so.
+"""
+from __future__ import annotations
+
+import contextlib
+import statistics
+import time
+from typing import Any, Callable, ContextManager, Sequence
+
+import torch
+from torch import Tensor, nn
+from torch.utils.flop_counter import FlopCounterMode
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _percentile(values: Sequence[float], q: float) -> float:
+    ordered = sorted(values)
+    k = (len(ordered) - 1) * q
+    lo, hi = int(k), min(int(k) + 1, len(ordered) - 1)
+    return ordered[lo] + (ordered[hi] - ordered[lo]) * (k - lo)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def uses_spconv(model: nn.Module) -> bool:
+    """True when any submodule comes from the spconv package (its FLOPs are not counted)."""
+    return any(type(m).__module__.startswith("spconv") for m in model.modules())
+
+
+def count_flops(detector: nn.Module, points: Tensor, autocast: Callable[[], ContextManager] | None = None) -> dict[str, Any]:
+    """FLOPs of one forward (voxelize -> head) on ``points`` (N, 4), batch 1."""
+    autocast = autocast or contextlib.nullcontext
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), autocast(), counter:
+        detector([points])
+    note = "FlopCounterMode over voxelize->head (aten ops; a multiply-add counts 2)"
+    if uses_spconv(detector):
+        note += "; spconv sparse convolutions are NOT counted, so this is a lower bound"
+    return {"flops_per_frame": int(counter.get_total_flops()), "flops_note": note}
+
+
+def _stages(detector: nn.Module) -> tuple[Callable, Callable, Callable, Callable, nn.Module, Callable]:
+    """(voxelize, encode, backbone, head, inner detector, autocast) of a
+    :class:`models.detector.Detector` or of a :class:`models.inference.InferenceDetector`
+    (whose stage methods apply its layout changes and its precision)."""
+    if hasattr(detector, "voxelize") and hasattr(detector, "detector"):
+        inner = detector.detector
+        return (detector.voxelize, detector.encode, detector.backbone, detector.head, inner, contextlib.nullcontext)
+    return (detector.voxelizer, detector.encoder, detector.backbone, detector.head, detector, contextlib.nullcontext)
+
+
+def _stage_times(detector: nn.Module, points: Tensor, device: str) -> dict[str, float]:
+    voxelize, encode, backbone, head, inner, autocast = _stages(detector)
+    marks = [time.perf_counter()]
+
+    def mark() -> None:
+        _sync(device)
+        marks.append(time.perf_counter())
+
+    voxels = voxelize([points]); mark()
+    with autocast():
+        feats = encode(voxels); mark()
+        bev = backbone(feats); mark()
+        out = head(bev); mark()
+    inner.postprocess(inner.head.decode(out, inner.postprocess.pre_nms_top_k)); mark()
+    names = ("voxelize", "encode", "backbone", "head", "postprocess")
+    return {n: (marks[i + 1] - marks[i]) * 1e3 for i, n in enumerate(names)}
+
+
+def measure_speed(detector: nn.Module, clouds: Sequence[Tensor], device: str, warmup: int = 5,
+                  iterations: int = 20, autocast: Callable[[], ContextManager] | None = None,
+                  precision: str = "fp32", params: int | None = None) -> dict[str, Any]:
+    """Batch-1 latency of ``detector`` on ``clouds`` (each (N_i, 4), already on ``device``).
+
+    Returns the ``speed`` block of metrics.json / profile.json (see the module docstring).
+    ``params`` overrides the parameter count (pass the trained model's: BN folding removes some).
+    """
+    if not clouds:
+        raise ValueError("measure_speed needs at least one point cloud")
+    autocast = autocast or contextlib.nullcontext
+    was_training = detector.training
+    detector.eval()
+    fast_path = hasattr(detector, "voxelize") and hasattr(detector, "detector")
+    frame = lambda i: clouds[i % len(clouds)]  # noqa: E731
+    total: list[float] = []
+    stages: dict[str, list[float]] = {}
+    try:
+        with torch.inference_mode(), autocast():
+            for i in range(warmup):
+                detector.predict([frame(i)])
+            _sync(device)
+            for i in range(iterations):
+                t0 = time.perf_counter()
+                detector.predict([frame(i)])
+                _sync(device)
+                total.append((time.perf_counter() - t0) * 1e3)
+            for i in range(iterations):
+                for k, v in _stage_times(detector, frame(i), device).items():
+                    stages.setdefault(k, []).append(v)
+    finally:
+        detector.train(was_training)
+    median = statistics.median(total)
+    return {
+        "device": device,
+        "device_name": device_name(device),
+        "precision": precision,
+        "fast_path": fast_path,
+        "batch_size": 1,
+        "warmup": warmup,
+        "iterations": iterations,
+        "threads": torch.get_num_threads(),
+        "latency_ms": {"median": median, "p90": _percentile(total, 0.9), "mean": statistics.fmean(total),
+                       "min": min(total)},
+        "fps": 1000.0 / median,
+        "stages_ms": {k: statistics.median(v) for k, v in stages.items()},
+        "params": params if params is not None else count_parameters(detector),
+        **count_flops(detector, frame(0), autocast),
+    }
+
+
+def device_name(device: str) -> str:
+    """A human name of the device timings were taken on (GPU model, or CPU model and cores)."""
+    if device.startswith("cuda") and torch.cuda.is_available():
+        return torch.cuda.get_device_name(torch.device(device))
+    import platform
+
+    import psutil
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu} ({psutil.cpu_count(logical=True)} logical cores, {torch.get_num_threads()} torch threads)"

@@ -1,0 +1,44 @@
+"""``python -m bench.profile model=NAME [checkpoint=PATH] [points=FILE.bin] [device=cpu|cuda] [precision=fp32|bf16]``
+
+A thin wrapper over :func:`bench.loop.profiling.profile` (also :func:`bench.api.profile`):
+memory and speed of a detector without training. Writes
+``<results_dir>/profile/<run_name>/profile.json``; the schema is in :mod:`bench.loop.profiling`.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from bench.configs import CONFIG_DIR
+from bench.loop.config import check_overrides, register_resolvers
+from bench.loop.profiling import profile
+
+register_resolvers()
+
+
+@hydra.main(version_base="1.3", config_path="configs", config_name="profile")
+def main(cfg: DictConfig) -> None:
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    rec = profile(cfg, out_dir)
+    s = rec["speed"]
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stages_ms"].items())
+    print(f"{rec['model']} on {s['device_name']} ({rec['precision']}): median {s['latency_ms']['median']:.1f} ms, "
+          f"p90 {s['latency_ms']['p90']:.1f} ms, {s['fps']:.1f} FPS; stages (ms): {stages}; "
+          f"{s['params'] / 1e6:.2f} M params, {s['flops_per_frame'] / 1e9:.1f} GFLOP/frame; "
+          f"peak RSS {rec['memory']['inference']['cpu_rss_peak_mb']:.0f} MiB -> {out_dir / 'profile.json'}")
+
+
+def cli() -> None:
+    problem = check_overrides(str(CONFIG_DIR), "profile", sys.argv[1:])
+    if problem:
+        print(f"Error in the command line: {problem}", file=sys.stderr)
+        sys.exit(2)
+    main()
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,93 @@
+"""A detector is an explicit composition of five stages, each chosen in config.
+
+    Voxelizer -> encoder -> backbone -> head -> PostProcessor
+
+Each stage is a plain ``nn.Module`` with a typed signature (see :mod:`models.types`), so a
+reader can see what flows where and the profiler can time each stage on its own.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from models.heads.base import DenseHead
+from models.types import BEVGrid, Detections, FramePredictions, Voxels
+
+
+class Detector(nn.Module):
+    """voxelize -> encode -> BEV backbone -> dense head -> post-process.
+
+    Args:
+        class_names: names of label indices 0..C-1.
+        voxelizer: points -> :class:`Voxels`.
+        encoder: :class:`Voxels` -> (B, C_enc, H, W) BEV features; exposes ``out_channels``
+            and ``grid`` (a :class:`BEVGrid` of its output).
+        backbone: (B, C_enc, H, W) -> (B, C_bb, H / s, W / s); exposes ``in_channels``,
+            ``out_channels`` and ``stride`` s. A factory (Hydra ``_partial_``) is built with
+            ``in_channels=encoder.out_channels``, so the width is derived, not configured twice.
+        head: a factory (Hydra ``_partial_``) returning a :class:`DenseHead`.
+        postprocess: candidates -> :class:`FramePredictions`.
+
+    Construction checks that the stages agree (encoder channels = backbone input channels; the
+    encoder's grid divisible by the backbone's downsampling; the head's grid, when it exposes
+    one, equal to the backbone's output grid) and raises ``ValueError`` naming the values.
+    ``grid`` is the :class:`BEVGrid` of the backbone's output; ``bev_features(points)`` runs up
+    to the backbone (what the head reads).
+    """
+
+    def __init__(self, class_names: Sequence[str], voxelizer: nn.Module, encoder: nn.Module,
+                 backbone: nn.Module | Callable[..., nn.Module], head: Callable[..., nn.Module],
+                 postprocess: nn.Module, name: str = "detector") -> None:
+        super().__init__()
+        if not isinstance(backbone, nn.Module):
+            backbone = _build_backbone(backbone, encoder.out_channels)
+        if encoder.out_channels != backbone.in_channels:
+            raise ValueError(f"encoder.out_channels={encoder.out_channels} does not match "
+                             f"backbone.in_channels={backbone.in_channels}")
+        g = encoder.grid
+        # The backbone's levels must tile the encoder's map exactly, or the head's grid (derived
+        # below) would not match the map it receives.
+        down = int(getattr(backbone, "max_downsample", backbone.stride))
+        if g.width % down or g.height % down:
+            raise ValueError(f"encoder grid (H={g.height}, W={g.width}) is not divisible by the backbone's "
+                             f"downsampling {down} (stride {backbone.stride}); change point_cloud_range, "
+                             f"voxel_size or the backbone's layer_strides")
+        self.name = name
+        self.class_names = list(class_names)
+        self.voxelizer, self.encoder, self.backbone = voxelizer, encoder, backbone
+        grid = BEVGrid(g.x_min, g.y_min, g.x_max, g.y_max, g.cell_x * backbone.stride,
+                       g.cell_y * backbone.stride, g.width // backbone.stride, g.height // backbone.stride)
+        self.grid = grid
+        """:class:`BEVGrid` of the backbone's output, the map the head reads."""
+        self.head = head(in_channels=backbone.out_channels, grid=grid, class_names=self.class_names)
+        head_grid = getattr(self.head, "grid", grid)
+        if tuple(head_grid) != tuple(grid):
+            raise ValueError(f"head grid {head_grid} does not match the backbone's output grid {grid}")
+        self.postprocess = postprocess
+
+    def bev_features(self, points: Sequence[Tensor]) -> Tensor:
+        """Backbone output (B, C_bb, H, W) for a batch of clouds (N_i, 4) (what the head reads)."""
+        return self.backbone(self.encoder(self.voxelizer(points)))
+
+    def forward(self, points: Sequence[Tensor]) -> Any:
+        """Raw head output for a batch of clouds, each (N_i, 4) in the LiDAR frame."""
+        return self.head(self.bev_features(points))
+
+    def loss(self, points: Sequence[Tensor], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
+        return self.head.loss(self(points), gt_boxes, gt_labels)
+
+    @torch.no_grad()
+    def predict(self, points: Sequence[Tensor]) -> list[FramePredictions]:
+        return self.postprocess(self.head.decode(self(points), self.postprocess.pre_nms_top_k))
+
+
+def _build_backbone(factory: Callable[..., nn.Module], in_channels: int) -> nn.Module:
+    """``factory(in_channels=...)``; a width the factory already holds must agree (a config that
+    still says ``in_channels`` and disagrees is an error, not silently overridden)."""
+    given = getattr(factory, "keywords", {}).get("in_channels")
+    if given is not None and int(given) != int(in_channels):
+        raise ValueError(f"encoder.out_channels={in_channels} does not match backbone.in_channels={given} "
+                         f"(leave backbone.in_channels out: the detector derives it)")
+    return factory(**({} if given is not None else {"in_channels": in_channels}))

@@ -1,0 +1,171 @@
+"""Anchors and their target assignment, as OpenPCDet's ``AnchorGenerator`` and
+``AxisAlignedTargetAssigner`` define them (so that OpenPCDet checkpoints read the same anchors).
+
+Anchor layout: ``(H, W, A, 7)`` with the A anchors of a location ordered class-major, then size,
+then rotation (OpenPCDet concatenates its per-class ``(1, H, W, sizes, rotations, 7)`` tensors
+along the size axis). Flattened, anchor ``k = (row * W + col) * A + a``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, NamedTuple, Sequence
+
+import torch
+from torch import Tensor
+
+from bench.geometry.boxes import limit_period
+from bench.geometry.iou import bev_iou
+from models.heads.coders import ResidualCoder
+from models.types import BEVGrid
+
+IoUFn = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass(frozen=True)
+class AnchorSpec:
+    """Anchors of one class (one entry of OpenPCDet's ``ANCHOR_GENERATOR_CONFIG``).
+
+    sizes: (l, w, h) of each anchor size, metres; bottom_height: z of the anchor's bottom face in
+    the LiDAR frame; rotations: yaw of each rotation, radians; align_center: False puts the
+    anchors on ``linspace(x_min, x_max, W)`` (OpenPCDet's default), True on cell centres.
+    """
+
+    class_name: str
+    sizes: tuple[tuple[float, float, float], ...]
+    rotations: tuple[float, ...]
+    bottom_height: float
+    matched_threshold: float
+    unmatched_threshold: float
+    align_center: bool = False
+
+    @staticmethod
+    def from_config(cfg: dict) -> "AnchorSpec":
+        """Build from an OpenPCDet-style mapping (keys as in ``pointpillar.yaml``, lower case)."""
+        heights = list(cfg["anchor_bottom_heights"])
+        if len(heights) != 1:
+            raise ValueError(f"anchors of {cfg['class_name']!r}: exactly one anchor_bottom_heights entry is "
+                             f"supported (OpenPCDet's single-head layout), got {heights}")
+        return AnchorSpec(str(cfg["class_name"]), tuple(tuple(float(v) for v in s) for s in cfg["anchor_sizes"]),
+                          tuple(float(r) for r in cfg["anchor_rotations"]), float(heights[0]),
+                          float(cfg["matched_threshold"]), float(cfg["unmatched_threshold"]),
+                          bool(cfg.get("align_center", False)))
+
+    @property
+    def num_anchors(self) -> int:
+        return len(self.sizes) * len(self.rotations)
+
+
+def _axis(lo: float, hi: float, n: int, align_center: bool) -> Tensor:
+    """Anchor centre coordinates along one axis (OpenPCDet's two formulas)."""
+    i = torch.arange(n, dtype=torch.float64)
+    if align_center:
+        stride = (hi - lo) / n
+        return (lo + (i + 0.5) * stride).float()
+    stride = (hi - lo) / max(n - 1, 1)
+    return (lo + i * stride).float()
+
+
+def generate_anchors(grid: BEVGrid, specs: Sequence[AnchorSpec]) -> tuple[Tensor, Tensor]:
+    """Anchors of every location of ``grid``.
+
+    Returns:
+        anchors: (H, W, A, 7) LiDAR boxes (z is the geometric centre: bottom + h / 2).
+        anchor_class: (A,) int64 index of each anchor's spec (class) in ``specs``.
+    """
+    per_class, classes = [], []
+    for c, spec in enumerate(specs):
+        xs = _axis(grid.x_min, grid.x_max, grid.width, spec.align_center)
+        ys = _axis(grid.y_min, grid.y_max, grid.height, spec.align_center)
+        sizes = torch.tensor(spec.sizes, dtype=torch.float32)          # (S, 3)
+        rots = torch.tensor(spec.rotations, dtype=torch.float32)       # (R,)
+        S, R = len(sizes), len(rots)
+        yy, xx = torch.meshgrid(ys, xs, indexing="ij")                  # (H, W)
+        centre = torch.stack([xx, yy], -1)[:, :, None, None, :].expand(-1, -1, S, R, 2)
+        size = sizes[None, None, :, None, :].expand(grid.height, grid.width, S, R, 3)
+        z = spec.bottom_height + size[..., 2:3] / 2
+        rot = rots[None, None, None, :, None].expand(grid.height, grid.width, S, R, 1)
+        per_class.append(torch.cat([centre, z, size, rot], -1).reshape(grid.height, grid.width, S * R, 7))
+        classes.append(torch.full((S * R,), c, dtype=torch.long))
+    return torch.cat(per_class, dim=2), torch.cat(classes)
+
+
+def nearest_bev_iou(a: Tensor, b: Tensor) -> Tensor:
+    """OpenPCDet's "nearest BEV" IoU: each box snapped to its closest axis-aligned footprint.
+
+    A box whose |yaw| (mod pi) is under pi/4 keeps (l, w) along (x, y), else swaps them.
+    a (N, 7), b (M, 7) -> (N, M).
+    """
+    def aligned(boxes: Tensor) -> Tensor:
+        rot = limit_period(boxes[:, 6], 0.5, torch.pi).abs()
+        dims = torch.where((rot < torch.pi / 4)[:, None], boxes[:, [3, 4]], boxes[:, [4, 3]])
+        return torch.cat([boxes[:, 0:2] - dims / 2, boxes[:, 0:2] + dims / 2], dim=1)
+
+    ba, bb = aligned(a), aligned(b)
+    lo = torch.maximum(ba[:, None, :2], bb[None, :, :2])
+    hi = torch.minimum(ba[:, None, 2:], bb[None, :, 2:])
+    inter = (hi - lo).clamp(min=0).prod(-1)
+    area_a = (ba[:, 2:] - ba[:, :2]).prod(-1)
+    area_b = (bb[:, 2:] - bb[:, :2]).prod(-1)
+    return inter / (area_a[:, None] + area_b[None, :] - inter).clamp(min=1e-6)
+
+
+# "rotated" is the shared exact BEV IoU (it only clips polygons whose bounding circles meet).
+IOU_FUNCTIONS: dict[str, IoUFn] = {"nearest": nearest_bev_iou, "rotated": bev_iou}
+
+
+class AnchorTargets(NamedTuple):
+    """Targets of the N anchors of one frame.
+
+    labels:      (N,) int64: -1 ignored, 0 background, c + 1 for class index c (OpenPCDet's code).
+    gt_index:    (N,) int64 ground-truth row each foreground anchor regresses, -1 elsewhere.
+    reg_targets: (N, code_size) residual codes (zero off the foreground).
+    """
+
+    labels: Tensor
+    gt_index: Tensor
+    reg_targets: Tensor
+
+
+def assign_targets(anchors: Tensor, anchor_class: Tensor, matched: Tensor, unmatched: Tensor,
+                   gt_boxes: Tensor, gt_labels: Tensor, coder: ResidualCoder,
+                   iou_fn: IoUFn = nearest_bev_iou) -> AnchorTargets:
+    """OpenPCDet's ``AxisAlignedTargetAssigner`` (no sampling: ``POS_FRACTION -1``) for one frame.
+
+    An anchor matches only ground truth of its own class. It is foreground if its best IoU is
+    at least its class's matched threshold, or if it is (one of) the best anchors of some ground
+    truth with IoU > 0 (forced match); background if its best IoU is under the unmatched
+    threshold and it is not forced; ignored otherwise.
+
+    Args:
+        anchors: (N, 7); anchor_class: (N,) class index; matched, unmatched: (N,) thresholds.
+        gt_boxes: (M, 7) LiDAR boxes; gt_labels: (M,) class index.
+    """
+    n = anchors.shape[0]
+    labels = torch.full((n,), -1, dtype=torch.long, device=anchors.device)
+    gt_index = torch.full((n,), -1, dtype=torch.long, device=anchors.device)
+    reg = anchors.new_zeros((n, coder.code_size))
+    if gt_boxes.shape[0] == 0:
+        return AnchorTargets(labels.zero_(), gt_index, reg)
+    # An anchor only ever matches ground truth of its own class, so IoUs are computed per class
+    # block (a third of the anchors against that class's boxes), not anchors x all boxes.
+    best = anchors.new_full((n,), -1.0)
+    best_gt = torch.zeros(n, dtype=torch.long, device=anchors.device)
+    forced = torch.zeros(n, dtype=torch.bool, device=anchors.device)
+    for c in torch.unique(gt_labels).tolist():
+        a_idx = torch.nonzero(anchor_class == c, as_tuple=True)[0]
+        g_idx = torch.nonzero(gt_labels == c, as_tuple=True)[0]
+        if a_idx.numel() == 0:
+            continue
+        iou = iou_fn(anchors[a_idx], gt_boxes[g_idx])                # (N_c, M_c)
+        b, bg = iou.max(dim=1)
+        best[a_idx], best_gt[a_idx] = b, g_idx[bg]
+        gt_best = iou.max(dim=0).values                              # per ground truth
+        forced[a_idx] = ((iou == gt_best[None, :]) & (gt_best > 0)[None, :]).any(dim=1)
+    cls_of_best = gt_labels[best_gt] + 1
+    fg = (best >= matched) | forced
+    labels = torch.where(best < unmatched, torch.zeros_like(labels), labels)
+    labels = torch.where(fg, cls_of_best, labels)
+    gt_index = torch.where(fg, best_gt, gt_index)
+    fg_idx = torch.nonzero(fg, as_tuple=True)[0]
+    reg[fg_idx] = coder.encode(gt_boxes[best_gt[fg_idx]], anchors[fg_idx])
+    return AnchorTargets(labels, gt_index, reg)
