@@ -1,4 +1,4 @@
-"""``python -m bench.pose_study``: the leader-follower pose study (issue 6) in one command.
+"""``python -m bench.pose_study``: the leader-follower pose study in one command.
 
 For each detector in ``models`` (default PointPillars and Pillar-Bin, CPU-sized): take its
 checkpoint (``checkpoints.<model>=PATH``, or ``random`` for untrained weights) or train it on

@@ -1,6 +1,6 @@
 """Speed of the simulator (pytest-benchmark; run with ``--benchmark-enable`` to time).
 
-Targets (issue 2, item 5): one hdl64 frame (~130k rays) <= 0.3 s on one core; 1,000 frames
+Targets: one hdl64 frame (~130k rays) <= 0.3 s on one core; 1,000 frames
 <= 5 min on a 2-core machine (measured by the README's command, not here: too long for tests).
 """
 from __future__ import annotations

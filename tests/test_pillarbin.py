@@ -21,29 +21,32 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 # --- configs ----------------------------------------------------------------------------------
-def test_pillarbin_config_is_pointpillars_with_the_papers_caps_and_the_bin_head() -> None:
-    pb, pp = compose_model("pillarbin"), compose_model("pointpillars")
-    assert pb.max_voxels == [PAPER_PILLAR_CAPS["max_pillars"]] * 2
-    assert pb.max_points_per_voxel == PAPER_PILLAR_CAPS["max_points_per_pillar"]
-    assert pb.pillar_features == "pillarbin10"
-    assert list(pb.point_cloud_range) == [0.0, -39.68, -3.0, 69.12, 39.68, 1.0]
-    assert list(pb.voxel_size) == list(pp.voxel_size) == [0.16, 0.16, 4.0]
-    assert pb.detector.backbone == pp.detector.backbone
-    assert pb.detector.postprocess == pp.detector.postprocess
-    head = pb.head
-    assert head._target_ == "models.heads.bin.BinHead"
-    assert (head.bin_width, head.search_range, head.bin_yaw, head.templates) == (0.2, 0.6, 15.0, True)
+def _shapes(module: torch.nn.Module) -> dict[str, tuple[int, ...]]:
+    return {k: tuple(v.shape) for k, v in module.state_dict().items()}
 
 
-def test_pillarbin_cpu_matches_pointpillars_cpu_but_for_the_head() -> None:
-    pb, pp = compose_model("pillarbin_cpu"), compose_model("pointpillars_cpu")
-    for key in ("point_cloud_range", "voxel_size", "max_points_per_voxel", "max_voxels", "pillar_features",
-                "pfn_filters", "class_names"):
-        assert pb[key] == pp[key], key
-    for stage in ("voxelizer", "encoder", "backbone", "postprocess"):
-        assert OmegaConf.to_container(pb.detector[stage], resolve=True) == \
-            OmegaConf.to_container(pp.detector[stage], resolve=True), stage
-    assert pb.head._target_ == "models.heads.bin.BinHead" and pp.head._target_ != pb.head._target_
+def test_pillarbin_builds_pointpillars_with_the_papers_caps_and_the_bin_head() -> None:
+    torch.manual_seed(0)
+    pb, pp = build_detector(compose_model("pillarbin")), build_detector(compose_model("pointpillars"))
+    assert pb.voxelizer.max_voxels == (PAPER_PILLAR_CAPS["max_pillars"],) * 2
+    assert pb.voxelizer.max_points_per_voxel == PAPER_PILLAR_CAPS["max_points_per_pillar"]
+    # the first PFN layer reads the paper's 10 point features
+    assert pb.encoder.pfn_layers[0].linear.in_features == PAPER_PILLAR_CAPS["point_features"]
+    assert tuple(pb.grid) == tuple(pp.grid) and (pb.grid.width, pb.grid.height) == (216, 248)
+    assert _shapes(pb.backbone) == _shapes(pp.backbone) and _shapes(pb.encoder) == _shapes(pp.encoder)
+    assert isinstance(pb.head, BinHead)
+    assert (pb.head.coder.bin_width, pb.head.coder.search_range) == (0.2, 0.6)
+
+
+def test_pillarbin_cpu_differs_from_pointpillars_cpu_in_the_head_only() -> None:
+    torch.manual_seed(0)
+    pb, pp = build_detector(compose_model("pillarbin_cpu")), build_detector(compose_model("pointpillars_cpu"))
+    assert pb.voxelizer.max_voxels == pp.voxelizer.max_voxels and tuple(pb.grid) == tuple(pp.grid)
+    assert pb.voxelizer.max_points_per_voxel == pp.voxelizer.max_points_per_voxel
+    assert _shapes(pb.encoder) == _shapes(pp.encoder) and _shapes(pb.backbone) == _shapes(pp.backbone)
+    public = lambda m: {k: v for k, v in vars(m).items() if not k.startswith("_")}  # noqa: E731
+    assert public(pb.postprocess) == public(pp.postprocess)
+    assert isinstance(pb.head, BinHead) and not isinstance(pp.head, BinHead)
 
 
 def test_full_pillarbin_predicts_on_a_real_frame(kitti_points: torch.Tensor) -> None:
@@ -84,8 +87,6 @@ def test_every_ablation_point_builds_a_head() -> None:
 
 
 def test_ablation_experiment_composes_with_the_train_config() -> None:
-    if not (REPO / "configs" / "train.yaml").exists():
-        pytest.skip("configs/train.yaml (the loop helper's primary config) is not in the repo yet")
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):

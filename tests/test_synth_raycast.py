@@ -23,7 +23,7 @@ def test_presets_match_the_issue():
     assert max(UGV32.elevations_deg) == pytest.approx(10.0) and min(UGV32.elevations_deg) == pytest.approx(-30.0)
     assert (HDL64.azimuth_step_deg, HDL64.max_range, HDL64.mount_height) == (0.08, 120.0, 1.73)
     assert (UGV32.azimuth_step_deg, UGV32.max_range, UGV32.range_noise_std, UGV32.rate_hz) == (0.2, 100.0, 0.03, 10.0)
-    assert 125_000 <= HDL64.n_rays <= 135_000          # the issue's "~130k rays" a frame
+    assert 125_000 <= HDL64.n_rays <= 135_000          # an HDL-64E's ~130k rays a frame
     dirs = ray_grid(HDL64).directions
     assert dirs.shape == (HDL64.n_rays, 3) and np.allclose(np.linalg.norm(dirs, axis=1), 1, atol=1e-6)
     with pytest.raises(KeyError, match="not_a_field"):

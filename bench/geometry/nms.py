@@ -17,7 +17,7 @@ from torch import Tensor
 
 
 def _bev_iou(a: Tensor, b: Tensor) -> Tensor:
-    from bench.geometry.iou import bev_iou  # the shared exact rotated IoU (eval helper's module)
+    from bench.geometry.iou import bev_iou  # the exact rotated IoU the evaluation uses too
     return bev_iou(a, b)
 
 

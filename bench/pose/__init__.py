@@ -1,4 +1,4 @@
-"""The leader-follower pose study (issue 6).
+"""The leader-follower pose study.
 
 Modules: :mod:`paths` (drive paths and kinematics), :mod:`ego` (the follower's IMU/GNSS ego
 pose), :mod:`world` and :mod:`sequences` (simulated sequences and the KITTI training set, on the

@@ -76,10 +76,7 @@ def _vehicle_dets(det: Detections, label: int) -> tuple[torch.Tensor, torch.Tens
 def _ap_per_tau(gt: list, preds: list[Detections], class_names: Sequence[str], taus: Sequence[float],
                 vehicle: str) -> tuple[dict[float, dict[str, float | None]], str | None]:
     """Devkit AP (R40, moderate; BEV and 3D) of the vehicle class keeping scores >= tau."""
-    try:
-        from bench.eval.kitti_ap import evaluate
-    except ImportError as err:  # the eval package is another helper's; say so, do not fake it
-        return {t: {"bev": None, "3d": None} for t in taus}, f"bench.eval.kitti_ap unavailable: {err}"
+    from bench.eval.kitti_ap import evaluate
     from bench.data.kitti import detections_to_kitti, select
     from bench.loop.evaluate import boxes_in_image  # the loop's camera-FOV rule, so APs compare
     from bench.synth.camera import IMAGE_SIZE, kitti_calib
