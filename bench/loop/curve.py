@@ -1,6 +1,6 @@
 """Learning curves: the val split scored during training, the best checkpoint, the plateau rule.
 
-With ``eval.every=N`` the loop (:func:`bench.train.train`) scores the val split after every N-th
+With ``eval.every=N`` the loop (:func:`bench.loop.run.fit`) scores the val split after every N-th
 epoch exactly as the final evaluation does (same predictor, frames, bootstrap seed), and the
 final evaluation adds the last point. Each point (:func:`make_point`) holds the epoch, the
 optimizer step, the training wall and CPU time so far, the epoch's mean losses, AP of every class
