@@ -108,7 +108,8 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
                          f"train.batch_size={t.batch_size} (drop_last={t.drop_last}); lower the batch size")
     optimizer, scheduler = engine.build_optimizer(
         model, lr=t.lr, weight_decay=t.weight_decay, total_steps=t.epochs * per_epoch, betas=t.betas,
-        pct_start=t.pct_start, div_factor=t.div_factor, final_div_factor=t.final_div_factor, moms=t.moms)
+        pct_start=t.pct_start, div_factor=t.div_factor, final_div_factor=t.final_div_factor, moms=t.moms,
+        decay_all=bool(t.get("weight_decay_all", True)))
     use_amp = bool(t.amp) and device.startswith("cuda")
     amp_dtype = _amp_dtype(t.amp_dtype)
     scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None

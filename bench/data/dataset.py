@@ -17,7 +17,8 @@ sees a point on the far edge); boxes are kept when their BEV centre lies in the 
 Bad input:
 
 * a split file naming a frame whose point cloud, calib or label file is missing raises at
-  construction, naming the split file, the line and the missing file;
+  construction, naming the split file, the line and the missing file; so does a frame without a
+  road plane when GT sampling sets boxes on road planes (``gt_sampling.use_road_plane``);
 * a malformed ``.bin``, label or calib raises when read (naming the file and line);
 * non-finite points (NaN / inf in any column) are dropped and counted; a cloud left empty (or
   empty on disk) is still a valid sample with 0 points, and is counted. :attr:`KittiDataset.skipped`
@@ -43,6 +44,7 @@ from torch.utils.data import Dataset
 from bench.data import kitti
 from bench.data.augment import GlobalAugment
 from bench.data.gt_database import GTSampler
+from bench.data.road_plane import PLANES_DIR, read_plane
 from bench.data.types import CLASS_NAMES, Batch, KittiObjects, Sample
 from bench.geometry.calib import Calib
 
@@ -86,6 +88,7 @@ class KittiDataset(Dataset):
         self.frame_ids = self._checked_frame_ids()
         self.augment = GlobalAugment(**augment) if isinstance(augment, Mapping) else augment
         self.gt_sampling = self._make_sampler(gt_sampling)
+        self.road_planes = self._check_road_planes()
         self.shuffle_points = bool(shuffle_points)
         self.seed = seed
         self.epoch = 0
@@ -112,6 +115,30 @@ class KittiDataset(Dataset):
                     raise FileNotFoundError(f"{split_file}:{lineno}: frame {frame_id!r} has no "
                                             f"{base / d / (frame_id + ext)}")
         return ids
+
+    def _check_road_planes(self) -> bool:
+        """Whether GT sampling sets pasted boxes on each frame's road plane; when it does, every
+        frame of the split must have its planes file (one listdir)."""
+        want = getattr(self.gt_sampling, "use_road_plane", False)
+        folder = self.root / kitti.split_folder(self.split) / PLANES_DIR
+        if not want or not self.has_labels or (want == "auto" and not folder.is_dir()):
+            return False
+        if not folder.is_dir():
+            raise FileNotFoundError(f"gt_sampling.use_road_plane=true but {folder} does not exist; a simulated root "
+                                    f"made before the simulator wrote road planes must be regenerated (delete it), "
+                                    f"or set gt_sampling.use_road_plane=auto|false")
+        present = set(os.listdir(folder))
+        split_file = self.root / "ImageSets" / f"{self.split}.txt"
+        missing = [f for f in self.frame_ids if f + ".txt" not in present]
+        if missing:
+            raise FileNotFoundError(f"{split_file}: {len(missing)} of {len(self.frame_ids)} frames have no road plane "
+                                    f"in {folder}, e.g. {folder / (missing[0] + '.txt')}; "
+                                    f"set gt_sampling.use_road_plane=false to paste without planes")
+        return True
+
+    def road_plane(self, i: int) -> np.ndarray:
+        """Frame i's road plane (4,) in the rectified camera frame (see :mod:`bench.data.road_plane`)."""
+        return read_plane(self.paths(i)["plane"])
 
     def _make_sampler(self, gt_sampling: Any) -> GTSampler | None:
         if gt_sampling is None or isinstance(gt_sampling, GTSampler):
@@ -197,7 +224,8 @@ class KittiDataset(Dataset):
             real = objs.name != "DontCare"
             obstacles = kitti.lidar_boxes(kitti.select(objs, real), calib)
             dontcare = torch.from_numpy(objs.bbox[~real])
-            pasted = self.gt_sampling(points, boxes, labels, difficulty, obstacles, rng, calib, dontcare)
+            plane = self.road_plane(i) if self.road_planes else None
+            pasted = self.gt_sampling(points, boxes, labels, difficulty, obstacles, rng, calib, dontcare, plane)
             points, boxes, labels, difficulty = pasted.points, pasted.boxes, pasted.labels, pasted.difficulty
         if self.augment is not None:
             points, boxes = self.augment(points, boxes, rng)

@@ -3,11 +3,15 @@
 Built once per dataset root from one split (the train split): for every labelled object with a
 3D box (all classes but DontCare) the LiDAR points inside its box are saved, relative to the box
 centre. At train time :class:`GTSampler` pastes objects of the evaluated classes into a frame, at
-the position they were recorded, until each class has ``sample_counts[c]`` boxes in the frame
-(OpenPCDet's KITTI counts: Car 15, Pedestrian 10, Cyclist 10), skipping any that would collide
-with a box already there (exact rotated BEV overlap against every existing 3D box, neighbour
-classes such as Van included, and against each other) or would cover a DontCare region of the
-image; the frame's own points inside the pasted boxes are removed.
+the BEV position they were recorded: ``sample_counts[c]`` candidates of each class (OpenPCDet's
+``LIMIT_WHOLE_SCENE: False``) or, with ``limit_whole_scene``, as many as bring the frame up to
+``sample_counts[c]`` boxes of that class. Candidates that would collide with a box already there
+(exact rotated BEV overlap against every existing 3D box, neighbour classes such as Van
+included, and against each other) or would cover a DontCare region of the image are skipped.
+With a road plane for the target frame (``use_road_plane``, OpenPCDet's ``USE_ROAD_PLANE``),
+each pasted box and its points are moved along z so that its bottom sits on that plane
+(:func:`bench.data.road_plane.put_boxes_on_plane`); without one a box keeps the height of the
+frame it came from. The frame's own points inside the pasted boxes are removed.
 
 On disk (``root/gt_database/<split>_<velodyne_dir>/``, written to a temp folder then renamed):
 
@@ -28,6 +32,7 @@ import torch
 from torch import Tensor
 
 from bench.data import kitti
+from bench.data.road_plane import put_boxes_on_plane
 from bench.geometry.boxes import points_in_boxes
 from bench.geometry.calib import Calib, boxes_to_image
 from bench.geometry.iou import bev_iou, image_iou
@@ -157,18 +162,29 @@ class GTSampler:
         db_root: where databases are kept (default ``root/gt_database``; set it for a read-only root).
         dontcare_max_overlap: a pasted box whose image box overlaps a DontCare region by more
             than this fraction of its own area is rejected (0: any overlap rejects).
+        limit_whole_scene: draw only as many candidates as bring a class up to its count
+            (OpenPCDet's base ``kitti_dataset.yaml``); False draws the full count every frame
+            (its ``pointpillar.yaml``).
+        use_road_plane: True: set pasted boxes on the target frame's road plane, which every
+            frame must have (``training/planes/``); "auto": when the root has a planes folder;
+            False: never. The dataset reads the planes and checks they exist.
     """
 
     def __init__(self, root: str | os.PathLike, class_names: Sequence[str], sample_counts: Mapping[str, int],
                  min_points: Mapping[str, int] | None = None, ignore_difficulty: Sequence[int] = (-1,),
                  db_split: str = "train", velodyne_dir: str = "velodyne",
                  num_features: int = kitti.POINT_FEATURES, dontcare_max_overlap: float = 0.0,
-                 db_root: str | os.PathLike | None = None) -> None:
+                 db_root: str | os.PathLike | None = None, limit_whole_scene: bool = True,
+                 use_road_plane: bool | str = "auto") -> None:
         unknown = set(sample_counts) - set(class_names)
         if unknown:
             raise ValueError(f"GTSampler: sample_counts names classes {sorted(unknown)} not in {list(class_names)}")
+        if use_road_plane not in (True, False, "auto"):
+            raise ValueError(f"GTSampler: use_road_plane must be true, false or 'auto', got {use_road_plane!r}")
         self.class_names = list(class_names)
         self.sample_counts = {c: int(sample_counts.get(c, 0)) for c in self.class_names}
+        self.limit_whole_scene = bool(limit_whole_scene)
+        self.use_road_plane = use_road_plane
         self.dontcare_max_overlap = float(dontcare_max_overlap)
         self.db_dir = build_gt_database(root, db_split, velodyne_dir, num_features, db_root=db_root)
         index = np.load(self.db_dir / "index.npz")
@@ -183,11 +199,13 @@ class GTSampler:
 
     def __repr__(self) -> str:
         sizes = {c: len(p) for c, p in self.pools.items()}
-        return f"GTSampler(db={self.db_dir}, sample_counts={self.sample_counts}, pool_sizes={sizes})"
+        return (f"GTSampler(db={self.db_dir}, sample_counts={self.sample_counts}, "
+                f"limit_whole_scene={self.limit_whole_scene}, use_road_plane={self.use_road_plane}, "
+                f"pool_sizes={sizes})")
 
     def __call__(self, points: Tensor, boxes: Tensor, labels: Tensor, difficulty: Tensor, obstacles: Tensor,
                  rng: np.random.Generator, calib: Calib | None = None,
-                 dontcare: Tensor | None = None) -> Pasted:
+                 dontcare: Tensor | None = None, road_plane: np.ndarray | None = None) -> Pasted:
         """Paste objects into one frame.
 
         Args:
@@ -197,24 +215,33 @@ class GTSampler:
             rng: the sample's generator.
             calib, dontcare: the frame's calibration and DontCare image regions (D, 4); when
                 both are given, pasted boxes in front of the camera must not cover a region.
+            road_plane: (4,) the frame's road plane (rectified camera frame, see
+                :mod:`bench.data.road_plane`); with ``calib``, pasted boxes are set on it.
+        Raises:
+            ValueError: a road plane without a calibration to place it in.
         """
+        if road_plane is not None and calib is None:
+            raise ValueError("GTSampler: a road plane needs the frame's calib to set boxes on it")
         taken = obstacles.float()
         new_idx: list[np.ndarray] = []
+        new_boxes: list[Tensor] = []
         for ci, c in enumerate(self.class_names):
-            want = self.sample_counts[c] - int((labels == ci).sum())
+            want = self.sample_counts[c] - (int((labels == ci).sum()) if self.limit_whole_scene else 0)
             pool = self.pools[c]
             if want <= 0 or len(pool) == 0:
                 continue
             cand = rng.choice(pool, size=min(want, len(pool)), replace=False)
             cand_boxes = torch.from_numpy(self.index["box"][cand])
+            if road_plane is not None:      # before the DontCare test, which projects the final box
+                cand_boxes = put_boxes_on_plane(cand_boxes, road_plane, calib)[0]
             keep = self._free(cand_boxes, taken, calib, dontcare)
-            cand = cand[keep.numpy()]
-            new_idx.append(cand)
+            new_idx.append(cand[keep.numpy()])
+            new_boxes.append(cand_boxes[keep])
             taken = torch.cat([taken, cand_boxes[keep]])
         chosen = np.concatenate(new_idx) if new_idx else np.zeros(0, np.int64)
         if len(chosen) == 0:
             return Pasted(points, boxes, labels, difficulty, 0)
-        return self._paste(points, boxes, labels, difficulty, chosen)
+        return self._paste(points, boxes, labels, difficulty, chosen, torch.cat(new_boxes))
 
     def _free(self, cand: Tensor, taken: Tensor, calib: Calib | None, dontcare: Tensor | None) -> Tensor:
         """(K,) bool: candidates overlapping neither ``taken`` nor an earlier candidate (nor a
@@ -233,8 +260,10 @@ class GTSampler:
             free &= ~((depth > 0) & (cover > self.dontcare_max_overlap))
         return free
 
-    def _paste(self, points: Tensor, boxes: Tensor, labels: Tensor, difficulty: Tensor, chosen: np.ndarray) -> Pasted:
-        new_boxes = torch.from_numpy(self.index["box"][chosen])
+    def _paste(self, points: Tensor, boxes: Tensor, labels: Tensor, difficulty: Tensor, chosen: np.ndarray,
+               new_boxes: Tensor) -> Pasted:
+        """Put the database objects ``chosen`` (K,) into the frame as ``new_boxes`` (K, 7): their
+        points follow their boxes (stored relative to the recorded centre)."""
         inside = points_in_boxes(points, new_boxes).any(dim=1)
         counts = self.index["num_points"][chosen]
         starts = self.index["offset"][chosen]

@@ -4,6 +4,7 @@ A dataset root is laid out as KITTI's devkit expects::
 
     root/ImageSets/{train,val,test}.txt      one frame id per line
     root/training/{velodyne|velodyne_reduced, label_2, calib, image_2}/NNNNNN.{bin,txt,png}
+    root/training/planes/NNNNNN.txt          road planes (optional; bench.data.road_plane)
     root/testing/{velodyne|velodyne_reduced, calib, image_2}/NNNNNN.{bin,txt,png}
 
 The ``train`` and ``val`` splits read ``training/``; ``test`` reads ``testing/`` (no labels).
@@ -342,10 +343,10 @@ def read_split(root: str | os.PathLike, split: str) -> list[str]:
 def frame_paths(root: str | os.PathLike, split: str, frame_id: str,
                 velodyne_dir: str = "velodyne") -> dict[str, Path]:
     """Paths of one frame's files: keys 'points', 'label' (absent for the test split), 'calib',
-    'image'."""
+    'image', 'plane' (the road plane, which many roots lack; see :mod:`bench.data.road_plane`)."""
     base = Path(root) / split_folder(split)
     paths = {"points": base / velodyne_dir / f"{frame_id}.bin", "calib": base / "calib" / f"{frame_id}.txt",
-             "image": base / "image_2" / f"{frame_id}.png"}
+             "image": base / "image_2" / f"{frame_id}.png", "plane": base / "planes" / f"{frame_id}.txt"}
     if split != "test":
         paths["label"] = base / "label_2" / f"{frame_id}.txt"
     return paths

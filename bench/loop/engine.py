@@ -134,12 +134,16 @@ def batches_per_epoch(n_frames: int, batch_size: int, drop_last: bool, cap: int 
 def build_optimizer(model: nn.Module, lr: float, weight_decay: float, total_steps: int,
                     betas: Sequence[float] = (0.95, 0.99), pct_start: float = 0.4, div_factor: float = 10.0,
                     final_div_factor: float = 1e4, moms: Sequence[float] = (0.95, 0.85),
+                    decay_all: bool = True,
                     ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
     """AdamW + one-cycle, the recipe OpenPCDet's ``adam_onecycle`` trains these models with.
 
     The learning rate rises from ``lr / div_factor`` to ``lr`` over ``pct_start`` of the steps
     (cosine) and falls to ``lr / div_factor / final_div_factor``; beta1 cycles inversely between
-    ``moms`` (0.95 -> 0.85 -> 0.95).
+    ``moms`` (0.95 -> 0.85 -> 0.95). With ``decay_all`` every parameter is decayed, BatchNorm
+    and biases included, as OpenPCDet's ``OptimWrapper(true_wd=True, bn_wd=True)``
+    (tools/train_utils/optimization/__init__.py); False leaves the 1-D ones (BN, biases) undecayed.
+    The 1-D parameters form the second group in both cases.
     """
     if total_steps < 1:
         raise ValueError(f"one-cycle schedule needs total_steps >= 1, got {total_steps} "
@@ -147,9 +151,10 @@ def build_optimizer(model: nn.Module, lr: float, weight_decay: float, total_step
     decay, no_decay = [], []
     for name, p in model.named_parameters():
         if p.requires_grad:
-            (no_decay if p.ndim <= 1 else decay).append(p)  # no decay on BN / biases
+            (no_decay if p.ndim <= 1 else decay).append(p)   # two groups either way: a stable state order
     optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
-                                   {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=tuple(betas))
+                                   {"params": no_decay, "weight_decay": weight_decay if decay_all else 0.0}],
+                                  lr=lr, betas=tuple(betas))
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, max_lr=lr, total_steps=total_steps, pct_start=pct_start, anneal_strategy="cos",
         cycle_momentum=True, base_momentum=min(moms), max_momentum=max(moms), div_factor=div_factor,

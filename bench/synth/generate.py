@@ -6,6 +6,7 @@
       training/velodyne/NNNNNN.bin   float32 (x, y, z, reflectance), LiDAR frame, front sector
       training/label_2/NNNNNN.txt    KITTI label rows (see bench.synth.labels)
       training/calib/NNNNNN.txt      KITTI calib (see bench.synth.camera)
+      training/planes/NNNNNN.txt     the frame's road plane, as KITTI's planes files (bench.data.road_plane)
       training/image_2/NNNNNN.png    only with write_images=True: a depth/intensity render
       ImageSets/train.txt, val.txt   a deterministic split (val_fraction of the frames)
       ImageSets/trainval.txt         all frames
@@ -27,13 +28,14 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from bench.data.kitti import write_label, write_points
+from bench.data.road_plane import PLANES_DIR, lidar_plane_to_rect, plane_from_ground, write_plane
 from bench.data.types import KittiObjects
 from bench.io_atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 from bench.synth.camera import IMAGE_SIZE, kitti_calib, render_image
 from bench.synth.labels import MIN_HEIGHT_PX, MIN_POINTS, label_objects
 from bench.synth.raycast import Scan, cast
 from bench.synth.sampling import SceneConfig, sample_scene
-from bench.synth.scene import Scene
+from bench.synth.scene import GroundPlane, Scene
 from bench.synth.sensors import SensorPreset, get_sensor
 
 
@@ -43,6 +45,11 @@ class Frame(NamedTuple):
     scene: Scene
     scan: Scan
     labels: KittiObjects
+
+
+def road_plane(ground: GroundPlane) -> np.ndarray:
+    """A scene's ground as a KITTI road plane (4,): rectified camera frame of :func:`kitti_calib`."""
+    return lidar_plane_to_rect(plane_from_ground(ground.height, ground.slope_x, ground.slope_y), kitti_calib())
 
 
 def frame_rng(seed: int, index: int) -> np.random.Generator:
@@ -77,6 +84,7 @@ def _write_frame(job: _Job, index: int) -> tuple[int, int, dict[str, int]]:
     write_points(root / "velodyne" / f"{name}.bin", frame.scan.points)
     write_label(root / "label_2" / f"{name}.txt", frame.labels)
     atomic_write_text(root / "calib" / f"{name}.txt", kitti_calib().to_text())
+    write_plane(root / PLANES_DIR / f"{name}.txt", road_plane(frame.scene.ground))
     if job.write_images:
         import cv2
 
@@ -123,7 +131,7 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
     Args:
         out_dir: dataset root to create (existing frame files are overwritten).
         num_frames: frames to simulate (indices 0..num_frames-1).
-        sensor: preset name ('hdl64', 'ugv32') or a :class:`SensorPreset`.
+        sensor: preset name ('hdl64', 'hdl64_10hz', 'ugv32') or a :class:`SensorPreset`.
         seed: run seed; frame i depends on (seed, i) only.
         workers: worker processes (None: all cores; 1: in this process).
         val_fraction: share of frames listed in ImageSets/val.txt (the rest in train.txt).
@@ -151,7 +159,7 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
                            f"known: {sorted(SceneConfig.__dataclass_fields__)}")
         scene_config = SceneConfig(**dict(scene_config))
     root = Path(out_dir)
-    dirs = ["velodyne", "label_2", "calib"] + (["image_2"] if write_images else [])
+    dirs = ["velodyne", "label_2", "calib", PLANES_DIR] + (["image_2"] if write_images else [])
     for d in dirs:
         (root / "training" / d).mkdir(parents=True, exist_ok=True)
     (root / "ImageSets").mkdir(parents=True, exist_ok=True)

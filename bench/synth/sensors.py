@@ -17,6 +17,11 @@ Presets:
 * ``hdl64`` - KITTI's Velodyne HDL-64E: 64 beams from +2.0 deg to -24.9 deg (upper block of 32
   at ~1/3 deg spacing down to -8.33 deg, lower block of 32 at ~1/2 deg spacing, as the device
   is built), 0.08 deg azimuth step, 120 m, mounted 1.73 m above the road, ~2 cm range noise.
+  The 0.08 deg step is finer than KITTI's frames: about 2.2x their density.
+* ``hdl64_10hz`` - the same sensor at the density of KITTI's frames: 0.1728 deg azimuth step,
+  the 2,083 firings per beam and turn of the HDL-64E spinning at 10 Hz, as KITTI recorded it
+  (KITTI's paper gives ~1.3 million points/s at 10 Hz over 64 beams: ~2,030 a beam and turn,
+  0.177 deg). The default dataset's sensor.
 * ``ugv32`` - the Pillar-Bin paper's UGV LiDAR: 32 beams evenly from +10 deg to -30 deg,
   0.2 deg azimuth step, 100 m, +-3 cm range accuracy, 10 Hz. Its mount height is not in the
   paper; we assume 1.0 m (a small UGV's roof) and say so here.
@@ -97,11 +102,12 @@ HDL64 = SensorPreset(name="hdl64", elevations_deg=_hdl64_elevations(), azimuth_s
 UGV32 = SensorPreset(name="ugv32", elevations_deg=tuple(float(v) for v in np.linspace(10.0, -30.0, 32)),
                      azimuth_step_deg=0.2, max_range=100.0, mount_height=1.0, range_noise_std=0.03,
                      rate_hz=10.0)
-SENSORS: dict[str, SensorPreset] = {s.name: s for s in (HDL64, UGV32)}
+HDL64_10HZ = replace(HDL64, name="hdl64_10hz", azimuth_step_deg=0.1728)
+SENSORS: dict[str, SensorPreset] = {s.name: s for s in (HDL64, HDL64_10HZ, UGV32)}
 
 
 def get_sensor(name: str, **overrides: Any) -> SensorPreset:
-    """The preset called ``name`` ('hdl64' or 'ugv32'), optionally with fields overridden."""
+    """The preset called ``name`` ('hdl64', 'hdl64_10hz' or 'ugv32'), optionally with fields overridden."""
     if name not in SENSORS:
         raise KeyError(f"unknown sensor {name!r}; presets: {sorted(SENSORS)}")
     return SENSORS[name].with_overrides(**overrides) if overrides else SENSORS[name]

@@ -9,3 +9,5 @@ name: kitti
 root: ${data_dir}/kitti
 generate: null
 velodyne_dir: velodyne   # or velodyne_reduced (points in the camera's field of view)
+gt_sampling:
+  use_road_plane: auto   # training/planes/ when present (as OpenPCDet's USE_ROAD_PLANE), else recorded heights

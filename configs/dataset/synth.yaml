@@ -1,11 +1,13 @@
-# The embedded default: a synthetic KITTI-format dataset (HDL-64E-like LiDAR), generated on first
-# use by bench.synth into ${data_dir} and reused afterwards (bench.data.default.ensure_dataset).
-name: synth_hdl64
-root: ${data_dir}/synth_hdl64_n${.generate.num_frames}_s${.generate.seed}
+# The embedded default: a synthetic KITTI-format dataset (HDL-64E at KITTI's 10 Hz density,
+# 0.1728 deg azimuth step; dataset=synth_dense for the 0.08 deg preset), generated on first use by
+# bench.synth into ${data_dir} and reused afterwards (bench.data.default.ensure_dataset). Each
+# frame has its road plane in training/planes/ (docs/data_fidelity.md).
+name: synth_hdl64_10hz
+root: ${data_dir}/synth_${.generate.sensor}_n${.generate.num_frames}_s${.generate.seed}
 # Keyword arguments of bench.synth.generate(out_dir=root, ...); remove the block to never generate.
 generate:
   num_frames: 800
-  sensor: hdl64
+  sensor: hdl64_10hz
   seed: 0
 velodyne_dir: velodyne
 num_features: 4
@@ -26,7 +28,13 @@ gt_sampling:
   _target_: bench.data.gt_database.GTSampler
   _partial_: true        # the dataset supplies root, class_names, velodyne_dir
   db_split: ${..train_split}
-  sample_counts: {Car: 15, Pedestrian: 10, Cyclist: 10}
+  # OpenPCDet's tools/cfgs/kitti_models/pointpillar.yaml: SAMPLE_GROUPS Car:15, Pedestrian:15,
+  # Cyclist:15 drawn every frame (LIMIT_WHOLE_SCENE: False), USE_ROAD_PLANE: True. (Its base
+  # dataset_configs/kitti_dataset.yaml, which second.yaml keeps, has 20/15/15 filling each frame up
+  # to the count: limit_whole_scene=true; pv_rcnn.yaml has 15/10/10.)
+  sample_counts: {Car: 15, Pedestrian: 15, Cyclist: 15}
+  limit_whole_scene: false
+  use_road_plane: true   # the simulator writes every frame's plane; a root without them is an error
   min_points: {Car: 5, Pedestrian: 5, Cyclist: 5}
   ignore_difficulty: [-1]
   dontcare_max_overlap: 0.0

@@ -1,7 +1,9 @@
 # CenterPoint (Yin et al., CVPR 2021), voxel variant on KITTI: SECOND's full sparse middle
 # (OpenPCDet VoxelBackBone8x, 0.05 x 0.05 x 0.1 m voxels over [0, -40, -3, 70.4, 40, 1]) ->
 # HeightCompression (256) -> SECOND's RPN -> center head at stride 8 (0.4 m cells).
-# Post-processing as OpenPCDet's CenterPoint configs: score 0.1, 4096 before NMS, IoU 0.7, 500 kept.
+# Post-processing as OpenPCDet's tools/cfgs/waymo_models/centerpoint.yaml: score 0.1, 4096 before
+# NMS, IoU 0.7, 500 kept, class-agnostic (its NMS_TYPE nms_gpu goes to class_agnostic_nms in
+# pcdet/models/dense_heads/center_head.py generate_predicted_boxes).
 defaults:
   - second_lite
   - override head: center
@@ -23,4 +25,4 @@ detector:
     num_upsample_filters: [256, 256]
   postprocess:
     nms_iou: 0.7
-    per_class: true
+    per_class: false

@@ -4,7 +4,9 @@
 # development machine: ~1.3 CPU-s per step single-threaded, so ~10 min of training on 2 quiet
 # cores, which with generation and evaluation aims at the 15-minute main job.
 # AdamW + one-cycle as OpenPCDet's adam_onecycle (lr 0.003, wd 0.01, moms 0.95/0.85,
-# pct_start 0.4, div_factor 10), gradient norm clipped at 10.
+# pct_start 0.4, div_factor 10), gradient norm clipped at 10. Weight decay on every parameter,
+# BatchNorm and biases included, as its OptimWrapper(true_wd=True, bn_wd=True) does
+# (tools/train_utils/optimization/__init__.py); weight_decay_all=false spares 1-D parameters.
 train:
   name: cpu
   epochs: 5
@@ -14,6 +16,7 @@ train:
   max_batches_per_epoch: null   # cap batches per epoch (null = the whole train split)
   lr: 0.003
   weight_decay: 0.01
+  weight_decay_all: true
   betas: [0.95, 0.99]
   moms: [0.95, 0.85]
   pct_start: 0.4
