@@ -19,9 +19,9 @@ Presets:
   is built), 0.08 deg azimuth step, 120 m, mounted 1.73 m above the road, ~2 cm range noise.
   The 0.08 deg step is finer than KITTI's frames: about 2.2x their density.
 * ``hdl64_10hz`` - the same sensor at the density of KITTI's frames: 0.1728 deg azimuth step,
-  the 2,083 firings per beam and turn of the HDL-64E spinning at 10 Hz, as KITTI recorded it
-  (KITTI's paper gives ~1.3 million points/s at 10 Hz over 64 beams: ~2,030 a beam and turn,
-  0.177 deg). The default dataset's sensor.
+  2,083 firings per beam and turn: the HDL-64E spinning at 10 Hz, as KITTI recorded it (its
+  ~1.3 million points/s over 64 beams at 10 Hz are ~2,030 a beam and turn, 0.177 deg). The
+  default dataset's sensor.
 * ``ugv32`` - the Pillar-Bin paper's UGV LiDAR: 32 beams evenly from +10 deg to -30 deg,
   0.2 deg azimuth step, 100 m, +-3 cm range accuracy, 10 Hz. Its mount height is not in the
   paper; we assume 1.0 m (a small UGV's roof) and say so here.
