@@ -2,7 +2,7 @@
 # Writes a KITTI-format root (training/velodyne, label_2, calib[, image_2], ImageSets/*.txt).
 out_dir: null          # required: the dataset root to write (relative to where you run it)
 num_frames: 100
-sensor: hdl64          # hdl64 (KITTI's HDL-64E) | ugv32 (the Pillar-Bin paper's UGV LiDAR)
+sensor: hdl64          # hdl64 (HDL-64E, 0.08 deg) | hdl64_10hz (at KITTI's 10 Hz density, the default dataset's) | ugv32 (the Pillar-Bin paper's UGV LiDAR)
 seed: 0                # frame i depends on (seed, i) only: same bytes whatever `workers` is
 workers: null          # worker processes; null = all cores, 1 = in-process
 val_fraction: 0.25     # share of frames in ImageSets/val.txt

@@ -91,7 +91,7 @@ def ensure_dataset(dataset_cfg: Any) -> Path:
         raise DatasetNotFoundError(
             f"dataset root {root} does not exist. Put a KITTI-format dataset there (set dataset.root), "
             f"or use the embedded default (dataset=synth), or generate one with "
-            f"`python -m bench.synth out_dir={root} num_frames=800 sensor=hdl64 seed=0`")
+            f"`python -m bench.synth out_dir={root} num_frames=800 sensor=hdl64_10hz seed=0`")
     with file_lock(root.parent / f".{root.name}.lock"):
         if not root.exists():   # another process may have generated it while we waited
             _generate_atomically(root, dict(_to_plain(generate)))

@@ -14,6 +14,7 @@ frames (hdl64_10hz, seed 0) into ``--root`` when it holds no dataset.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from pathlib import Path
 from typing import Any
@@ -57,7 +58,7 @@ def frame_gaps(ds: KittiDataset, sampler: GTSampler, i: int, seed: int) -> dict[
 def _stats(gap: np.ndarray) -> dict[str, float]:
     if len(gap) == 0:
         return {"n": 0}
-    return {"n": int(len(gap)), "sd": float(gap.std()), "median_abs": float(np.median(np.abs(gap))),
+    return {"n": len(gap), "sd": float(gap.std()), "median_abs": float(np.median(np.abs(gap))),
             "p10": float(np.percentile(gap, 10)), "p90": float(np.percentile(gap, 90))}
 
 
@@ -70,7 +71,7 @@ def measure(root: Path, split: str = "train", seed: int = 0) -> dict[str, Any]:
     cat = {k: np.concatenate([f[k] for f in frames]) for k in ("recorded", "on_plane", "distance", "label")}
     cars = cat["label"] == 0
     by_distance = []
-    for lo, hi in zip(BINS[:-1], BINS[1:]):
+    for lo, hi in itertools.pairwise(BINS):
         m = cars & (cat["distance"] >= lo) & (cat["distance"] < hi)
         by_distance.append({"range_m": [lo, hi], "recorded": _stats(cat["recorded"][m]),
                             "on_plane": _stats(cat["on_plane"][m])})
@@ -93,16 +94,16 @@ def markdown(r: dict[str, Any]) -> str:
         return f"| {name} | {s['n']} | {s['sd']:.3f} | {s['median_abs']:.3f} | {s['p10']:+.3f} / {s['p90']:+.3f} |"
 
     lines = [f"# Pasted boxes' bottom against the target road (`{r['command']}`)", "",
-             f"{r['frames']} target frames ({r['split']} split of `{r['root']}`). Gap = box bottom - road "
-             f"under its centre, metres (+ floats, - sinks).", "",
+             (f"{r['frames']} target frames ({r['split']} split of `{r['root']}`). Gap = box bottom - road "
+              f"under its centre, metres (+ floats, - sinks)."), "",
              "| cars | boxes | sd | median abs | p10 / p90 |", "|---|---|---|---|---|",
              row("recorded heights (before)", r["cars"]["recorded"]), row("on the target plane", r["cars"]["on_plane"])]
     lines += ["", "| cars, BEV distance | boxes | sd (recorded) | median abs (recorded) | p10 / p90 (recorded) |",
               "|---|---|---|---|---|"]
     lines += [row(f"{b['range_m'][0]:.0f}-{b['range_m'][1]:.0f} m", b["recorded"]) for b in r["cars_by_distance"]]
     pf = r["per_frame"]
-    lines += ["", f"Per frame: {pf['real_cars_mean']:.1f} real cars, {pf['pasted_cars_mean']:.1f} pasted "
-              f"(max {pf['pasted_cars_max']})."]
+    lines += ["", (f"Per frame: {pf['real_cars_mean']:.1f} real cars, {pf['pasted_cars_mean']:.1f} pasted "
+                   f"(max {pf['pasted_cars_max']}).")]
     return "\n".join(lines) + "\n"
 
 

@@ -79,8 +79,8 @@ def measure(frames: int, kitti_root: Path | None) -> dict[str, Any]:
 
 def markdown(result: dict[str, Any]) -> str:
     lines = [f"# Points per frame (`{result['command']}`)", "",
-             f"Simulated: frames 0..{result['frames'] - 1} of seed 0, each preset. 'in image' = returns that "
-             f"project into the 1242 x 375 camera image (what a KITTI detector trains on).", "",
+             (f"Simulated: frames 0..{result['frames'] - 1} of seed 0, each preset. 'in image' = returns that "
+              f"project into the 1242 x 375 camera image (what a KITTI detector trains on)."), "",
              "| source | azimuth step | rays | all returns (mean) | in image: mean | median | p10 | p90 |",
              "|---|---|---|---|---|---|---|---|"]
     for name, p in result["presets"].items():
