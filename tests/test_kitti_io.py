@@ -105,13 +105,14 @@ finite = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
 @st.composite
 def kitti_objects(draw, with_score: bool):
     k = draw(st.integers(0, 6))
+    # Sizes are non-negative: a negative one is a broken label (tested in test_bad_input_catalogue).
     arr = lambda *shape: np.array(draw(st.lists(finite, min_size=int(np.prod(shape)), max_size=int(np.prod(shape)))),
                                   dtype=np.float64).reshape(shape)
     names = draw(st.lists(st.sampled_from(["Car", "Van", "Pedestrian", "Person_sitting", "Cyclist", "DontCare",
                                            "Misc"]), min_size=k, max_size=k))
     return KittiObjects(np.array(names, dtype="<U16"), arr(k), np.array(draw(st.lists(st.integers(-1, 3), min_size=k,
                                                                                        max_size=k)), dtype=np.int64),
-                        arr(k), arr(k, 4), arr(k, 3), arr(k, 3), arr(k), arr(k) if with_score else None)
+                        arr(k), arr(k, 4), np.abs(arr(k, 3)), arr(k, 3), arr(k), arr(k) if with_score else None)
 
 
 @settings(max_examples=60, deadline=None)

@@ -6,10 +6,16 @@ dataset is generated with ``bench.synth.generate(out_dir=..., **generate)`` (or 
 function the block's ``_target_`` names, e.g. configs/dataset/ugv_leader.yaml) into a temporary
 sibling folder that is renamed onto the root only when complete, so an interrupted generation
 never leaves a half dataset behind (the next run simply generates again).
+
+Generation is explicit: it writes only into ``dataset.cache_root`` (the config's cache folder, which
+``dataset.root`` defaults to), says where and how much, and a ``dataset.root`` that does not exist
+is an error naming it. An existing generated root is checked against the ``generate:`` block
+(:mod:`bench.data.generated`): one made with other parameters is an error saying what differs.
 """
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import shutil
 import uuid
@@ -18,6 +24,7 @@ from typing import Any, Iterator, Mapping
 
 from bench.data.kitti import split_folder
 
+log = logging.getLogger(__name__)
 
 class DatasetNotFoundError(FileNotFoundError):
     """A dataset root that holds no dataset and cannot be generated."""
@@ -86,16 +93,43 @@ def ensure_dataset(dataset_cfg: Any) -> Path:
         if missing:
             raise DatasetNotFoundError(f"dataset root {root} exists but lacks {', '.join(missing)}; "
                                        f"a KITTI root has ImageSets/ and training/{velodyne_dir}, calib, label_2")
+        if generate:
+            from bench.data.generated import check_generated
+
+            check_generated(root, dict(_to_plain(generate)))
         return root
     if not generate:
-        raise DatasetNotFoundError(
-            f"dataset root {root} does not exist. Put a KITTI-format dataset there (set dataset.root), "
-            f"or use the embedded default (dataset=synth), or generate one with "
-            f"`python -m bench.synth out_dir={root} num_frames=800 sensor=hdl64 seed=0`")
+        raise DatasetNotFoundError(_not_found_message(root))
+    check_generation_asked(dataset_cfg, root)
     with file_lock(root.parent / f".{root.name}.lock"):
         if not root.exists():   # another process may have generated it while we waited
             _generate_atomically(root, dict(_to_plain(generate)))
     return root
+
+
+def _not_found_message(root: Path) -> str:
+    """Where real KITTI goes, and (apart) the synthetic default: never 'generate into kitti/'."""
+    return (f"dataset root {root} does not exist. For real KITTI, download the 3D object benchmark "
+            f"(velodyne, label_2, calib, image_2) and put or link it there as {root}/ImageSets/"
+            f"{{train,val}}.txt and {root}/training/..., or set dataset.root=<your KITTI root>. "
+            f"For the embedded synthetic default use dataset=synth (generated under data_dir on first use); "
+            f"a synthetic root of your own: python -m bench.synth out_dir=data/my_synth num_frames=800")
+
+
+def check_generation_asked(dataset_cfg: Any, root: Path) -> None:
+    """Generate only where the config caches generated data (``dataset.cache_root``): a root the
+    user typed that does not exist is a typo until they say otherwise, not a place to fill.
+
+    A config without ``cache_root`` (a plain mapping from Python naming root and generate) asks
+    for generation into its root explicitly.
+    """
+    cache_root = _get(dataset_cfg, "cache_root")
+    if cache_root is None or resolve_root(cache_root) == root:
+        return
+    raise DatasetNotFoundError(
+        f"dataset root {root} does not exist (dataset.root). Fix the path; or, to generate the "
+        f"synthetic dataset there, set dataset.cache_root={root} instead of dataset.root (the default "
+        f"cache is {resolve_root(cache_root)})")
 
 
 def _to_plain(node: Any) -> Mapping[str, Any]:
@@ -115,13 +149,18 @@ def _generate_atomically(root: Path, generate: dict[str, Any]) -> None:
     The generator is ``generate['_target_']`` when the block names one (called with
     ``out_dir=`` and the block's other keys, through Hydra), else :func:`bench.synth.generate`.
     """
+    from bench.data.generated import describe, write_record
+
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = root.parent / f".{root.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    log.warning("generating the synthetic dataset (%s) into %s; later runs with the same dataset "
+                "config reuse it", describe(generate), root)
     try:
         if "_target_" in generate:
             from hydra.utils import call
 
             call(generate, out_dir=str(tmp))
+            write_record(tmp, generate)
         else:
             from bench.synth import generate as synth_generate
 

@@ -48,6 +48,10 @@ POINT_FEATURES = 4
 LABEL_FIELDS = 15
 """Fields of a ground-truth label line; prediction lines add a score (16)."""
 
+LABEL_FIELD_NAMES = ("type", "truncated", "occluded", "alpha", "left", "top", "right", "bottom", "h", "w", "l",
+                     "x", "y", "z", "rotation_y", "score")
+"""The name of each field of a label line, for error messages (the 16th is a prediction's score)."""
+
 # The devkit's difficulty definitions (cumulative: easy objects also count for moderate and hard).
 DIFFICULTY_NAMES = ("easy", "moderate", "hard")
 MIN_HEIGHT = (40.0, 25.0, 25.0)      # 2D box height in pixels, bottom - top
@@ -126,12 +130,20 @@ def parse_label_text(text: str, source: str = "<label>") -> KittiObjects:
         try:
             values = [float(v) for v in fields[1:]]
         except ValueError:
-            bad = next(v for v in fields[1:] if not _is_float(v))
-            raise KittiFormatError(f"{source}:{lineno}: non-number {bad!r} in {line[:80]!r}") from None
+            k = next(k for k, v in enumerate(fields[1:], start=1) if not _is_float(v))
+            raise KittiFormatError(f"{source}:{lineno}: non-number {fields[k]!r} in field {k + 1} "
+                                   f"({LABEL_FIELD_NAMES[k]})") from None
         if not all(np.isfinite(values)):
-            raise KittiFormatError(f"{source}:{lineno}: non-finite value in {line[:80]!r}")
+            k = next(k for k, v in enumerate(values, start=1) if not np.isfinite(v))
+            raise KittiFormatError(f"{source}:{lineno}: non-finite value {fields[k]!r} in field {k + 1} "
+                                   f"({LABEL_FIELD_NAMES[k]})")
         if values[1] != int(values[1]):
             raise KittiFormatError(f"{source}:{lineno}: occluded must be an integer, got {fields[2]!r}")
+        # DontCare rows carry -1 -1 -1 by convention; any other object with a negative size is
+        # a broken label that would silently change AP and the training targets.
+        if min(values[7:10]) < 0 and fields[0].lower() != "dontcare":
+            raise KittiFormatError(f"{source}:{lineno}: negative size (h, w, l) = {values[7:10]} for a "
+                                   f"{fields[0]} (only DontCare rows may carry -1 sizes)")
         names.append(fields[0])
         rows.append(values)
     if not rows:

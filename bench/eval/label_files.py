@@ -3,7 +3,8 @@
 ``evaluate_dirs(gt_dir, pred_dir, split_file=None)`` reads ``gt_dir/NNNNNN.txt`` (ground truth,
 15 fields a line) and ``pred_dir/NNNNNN.txt`` (predictions, 16 fields: the score last) for the
 frames of ``split_file`` (one id a line) or, without one, every ``*.txt`` in ``gt_dir``. A frame
-without a prediction file counts as no detections (one warning gives their number). A
+without a prediction file counts as no detections (one warning gives their number); a
+``pred_dir`` that does not exist is an error naming it (an empty folder is "no detections"). A
 malformed prediction line, a non-finite value or a negative size raises
 :class:`bench.data.kitti.KittiFormatError` naming the file and the line.
 """
@@ -53,6 +54,9 @@ def read_predictions(path: Path) -> KittiObjects:
 
 def load_dirs(gt_dir, pred_dir, split_file=None) -> tuple[list[str], list[KittiObjects], list[KittiObjects]]:
     """Read ground truth and predictions; warns once about frames without a prediction file."""
+    if not Path(pred_dir).is_dir():  # a typo must not score as "no detections" (AP 0)
+        raise FileNotFoundError(f"prediction folder {pred_dir} not found (pred_dir=...; an empty folder "
+                                f"is the way to say 'no detections')")
     ids = frame_ids(gt_dir, split_file)
     gts, preds, missing = [], [], 0
     for fid in ids:

@@ -46,6 +46,7 @@ def config_group_key(config: dict[str, Any]) -> str:
     pruned = {k: v for k, v in config.items() if k not in NON_CONFIG_KEYS}
     dataset = dict(pruned.get("dataset") or {})
     dataset.pop("root", None)  # where the data lives is not what it is (name + generate say that)
+    dataset.pop("cache_root", None)
     pruned["dataset"] = dataset
     # Distributed settings: the collective timeout changes no result; sync_bn does, but only when
     # on, so runs with the defaults keep the key they had before the ``dist`` block existed.

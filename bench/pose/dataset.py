@@ -20,10 +20,14 @@ from omegaconf import DictConfig, OmegaConf
 
 def ensure_generated(dataset_cfg: DictConfig) -> Path:
     """The dataset's root; generated with ``generate._target_`` when it does not exist yet."""
+    from bench.data.generated import check_generated, write_record
+
     root = Path(to_absolute_path(str(dataset_cfg.root)))
-    if (root / "ImageSets" / "train.txt").is_file():
-        return root
     gen: Any = dataset_cfg.get("generate")
+    if (root / "ImageSets" / "train.txt").is_file():
+        if gen:  # a cached root made with other parameters is an error, not reused silently
+            check_generated(root, OmegaConf.to_container(gen, resolve=True))
+        return root
     if not gen or "_target_" not in gen:
         from bench.data.default import ensure_dataset
 
@@ -31,10 +35,14 @@ def ensure_generated(dataset_cfg: DictConfig) -> Path:
     if root.exists():
         raise FileExistsError(f"dataset root {root} exists but has no ImageSets/train.txt; "
                               f"remove it to regenerate it")
+    from bench.data.default import check_generation_asked
+
+    check_generation_asked(dataset_cfg, root)
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = root.parent / f".{root.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
         call(OmegaConf.to_container(gen, resolve=True), out_dir=str(tmp))
+        write_record(tmp, OmegaConf.to_container(gen, resolve=True))
         try:
             os.rename(tmp, root)
         except OSError:

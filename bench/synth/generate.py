@@ -185,6 +185,7 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
         "min_points": int(min_points), "min_height_px": float(min_height_px),
         "points_per_frame_mean": float(np.mean([r[1] for r in results])) if results else 0.0,
         "labels": dict(sorted(labels.items())), "train": len(train), "val": len(val),
+        "val_fraction": float(val_fraction), "write_images": bool(write_images),
     }
     atomic_write_json(root / "synth_meta.json", summary)
     return summary

@@ -1,8 +1,12 @@
 # The embedded default: a synthetic KITTI-format dataset (HDL-64E-like LiDAR), generated on first
 # use by bench.synth into ${data_dir} and reused afterwards (bench.data.default.ensure_dataset).
 name: synth_hdl64
-root: ${data_dir}/synth_hdl64_n${.generate.num_frames}_s${.generate.seed}
-# Keyword arguments of bench.synth.generate(out_dir=root, ...); remove the block to never generate.
+# Where the data is read from. Generation (below) writes only into cache_root, so a dataset.root
+# that does not exist is an error naming it; set dataset.cache_root=DIR to generate into DIR.
+root: ${.cache_root}
+cache_root: ${data_dir}/synth_hdl64_n${.generate.num_frames}_s${.generate.seed}
+# Keyword arguments of bench.synth.generate(out_dir=cache_root, ...); remove the block to never generate.
+# A cached root made with other values is an error listing them (checked against its synth_meta.json).
 generate:
   num_frames: 800
   sensor: hdl64

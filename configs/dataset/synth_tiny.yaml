@@ -4,7 +4,7 @@ defaults:
   - _self_
 
 name: synth_tiny
-root: ${data_dir}/synth_tiny_n${.generate.num_frames}_s${.generate.seed}
+cache_root: ${data_dir}/synth_tiny_n${.generate.num_frames}_s${.generate.seed}
 generate:
   num_frames: 24
   sensor: hdl64

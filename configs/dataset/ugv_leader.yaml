@@ -7,7 +7,7 @@ defaults:
   - _self_
 
 name: ugv_leader
-root: ${data_dir}/ugv_leader_n${.generate.num_frames}_s${.generate.seed}
+cache_root: ${data_dir}/ugv_leader_n${.generate.num_frames}_s${.generate.seed}
 generate:
   _target_: bench.pose.sequences.generate_training_set
   num_frames: 300
