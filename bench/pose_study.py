@@ -315,4 +315,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from bench.cli_errors import run_cli
+
+    run_cli(main)  # a clear error prints as one line

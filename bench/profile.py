@@ -140,7 +140,9 @@ def cli() -> None:
     if problem:
         print(f"Error in the command line: {problem}", file=sys.stderr)
         sys.exit(2)
-    main()
+    from bench.cli_errors import run_cli
+
+    run_cli(main)
 
 
 if __name__ == "__main__":

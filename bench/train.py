@@ -23,7 +23,9 @@ log included; with ``-m`` Hydra also writes ``<results_dir>/runs/multirun.yaml``
     predictions/       val-split detections in KITTI label_2 format with score
     recall.csv, recall.png, pr_<metric>.png, bev/<frame>.png
 
-Bad input: an unknown group option or key fails at start listing the valid ones; a missing
+Bad input: an unknown group option or key fails at start listing the valid ones, a value of the
+wrong type names the key, the value and the type; a second run of the same run folder refuses at
+start, naming the process that holds it (bench.loop.run_lock); a missing
 dataset names the path and the command that generates it; a NaN/inf loss stops the run naming
 the iteration (the last good checkpoint stays); SIGINT/SIGTERM checkpoint and exit (code 130 /
 143) with status "interrupted", and ``resume=true`` continues it to the same result as an
@@ -273,9 +275,12 @@ def evaluate(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, 
         title = f"{cfg.model.name}: {metric.upper()} precision-recall (devkit's interpolated curve, val split)"
         if plots.pr_curves(run_dir / f"pr_{metric}.png", result["pr_curves"], metric, title=title):
             artifacts[f"pr_{metric}"] = f"pr_{metric}.png"
+    skipped = getattr(val_ds, "skipped", None)
+    if skipped and any(skipped.values()):
+        log.warning("val split: skipped while reading (counted, see metrics.json skipped_frames.val): %s", skipped)
     return {"ap": result["ap"], "recall": result["recall"], "val_frames": result["val_frames"],
             "fov_dropped_detections": result["fov_dropped_detections"], "inference_memory": mem.as_dict(),
-            "speed": speed, "artifacts": artifacts}
+            "speed": speed, "artifacts": artifacts, "val_skipped_frames": skipped}
 
 
 def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = (),
@@ -333,6 +338,9 @@ def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] 
         ev = evaluate(cfg, model, val_ds, device, run_dir, stop, ctx)
         if ev is not None:
             record["memory"]["inference"] = ev.pop("inference_memory")
+            # Per split: NaN/inf points dropped and empty clouds, in train and in val alike.
+            record["skipped_frames"] = {"train": record["train"].get("skipped_frames"),
+                                        "val": ev.pop("val_skipped_frames")}
             record.update(ev)
             record["artifacts"]["checkpoint"] = str(ckpt.latest(run_dir / "checkpoints").relative_to(run_dir))
         record["status"] = "completed"
@@ -378,9 +386,13 @@ def main(cfg: DictConfig) -> str:
     rank = D.env_rank()
     if rank > 0:
         _quiet_non_main_rank(rank)
+    from bench.loop.run_lock import hold
+
     try:
-        record = train_and_evaluate(cfg, run_dir, overrides=list(hc.overrides.task),
-                                    experiment=hc.runtime.choices.get("experiment"))
+        # Rank 0 alone writes the folder; a second identical run refuses here, naming the first.
+        with hold(run_dir) if rank == 0 else contextlib.nullcontext():
+            record = train_and_evaluate(cfg, run_dir, overrides=list(hc.overrides.task),
+                                        experiment=hc.runtime.choices.get("experiment"))
     except Interrupted as e:
         log.warning("%s", e)
         sys.exit(128 + e.signum)
@@ -421,7 +433,9 @@ def cli(argv: Sequence[str] | None = None) -> None:
         print(f"Error in the command line: {problem}", file=sys.stderr)
         sys.exit(2)
     sys.argv[1:] = argv + _non_main_overrides()
-    main()
+    from bench.cli_errors import run_cli
+
+    run_cli(main)  # a clear error prints as one line; HYDRA_FULL_ERROR=1 for the traceback
 
 
 if __name__ == "__main__":

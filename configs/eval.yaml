@@ -18,9 +18,14 @@ out_dir: null          # default RUN/eval_<precision>/
 max_frames: null       # first N val frames only (null: the run's own eval.max_frames)
 device: cpu            # cpu | cuda | auto
 
+# Nothing but the files asked for (out=, out_dir=): no outputs/<timestamp>/ folder, no log file.
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout
+
 hydra:
   run:
-    dir: outputs/eval/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .
   output_subdir: null
   job:
     chdir: false

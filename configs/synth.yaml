@@ -33,8 +33,14 @@ scene:
   road_slope_sd: 0.01
   road_heading_sd: 0.05
 
+# Nothing but out_dir: no outputs/<timestamp>/ folder, no log file.
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout
+
 hydra:
   run:
-    dir: outputs/synth/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .
+  output_subdir: null
   job:
     chdir: false

@@ -62,6 +62,6 @@ def evaluate_checkpoint(checkpoint: Path, precision: str = "fp32", out_dir: Path
               "precision": precision, "bf16_stages": list(bf16_stages) if precision == "bf16" else None,
               "device": device, **{k: block[k] for k in ("ap", "recall", "val_frames")},
               "memory": {"inference": block["inference_memory"]}, "speed": block["speed"],
-              "artifacts": block["artifacts"]}
+              "artifacts": block["artifacts"], "skipped_frames": {"val": block.get("val_skipped_frames")}}
     atomic_write_json(out_dir / "eval.json", record)
     return record

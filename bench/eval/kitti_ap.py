@@ -94,7 +94,9 @@ def evaluate(gt: Sequence[KittiObjects], pred: Sequence[KittiObjects],
     result: dict = {}
     intervals: dict = {}
     prepared = _Prepared(g, d)
-    _fill(result, intervals, prepared, classes, overlaps, with_aos, weights)
+    n_gt: dict[str, dict[str, int]] = {}
+    _fill(result, intervals, prepared, classes, overlaps, with_aos, weights, n_gt)
+    small = _warn_small_ground_truth(n_gt)
     if relaxed:
         rel, rel_int = {}, {}
         _fill(rel, rel_int, prepared, classes, RELAXED_OVERLAP, False, weights)
@@ -105,8 +107,26 @@ def evaluate(gt: Sequence[KittiObjects], pred: Sequence[KittiObjects],
         result["intervals"] = intervals
     result["meta"] = {"frames": len(gt), "bootstrap": int(bootstrap) if weights is not None else 0,
                       "seed": seed, "confidence": CONFIDENCE, "ignored_predictions": dropped,
-                      "aos": with_aos}
+                      "aos": with_aos, "ground_truth": n_gt, "small_ground_truth": small}
     return result
+
+
+MIN_GROUND_TRUTH = 41
+"""Valid ground-truth objects below which AP cannot reach 100: the devkit takes one score
+threshold per object, so with N <= 40 objects a perfect detector scores (N - 1) / 40 R40
+(measured with :func:`evaluate`: 1 object 0.0, 2 -> 2.5, 20 -> 47.5, 40 -> 97.5, 41 -> 100)."""
+
+
+def _warn_small_ground_truth(n_gt: dict[str, dict[str, int]]) -> dict[str, dict[str, int]]:
+    """Warn once about (class, difficulty) cells with too few objects for AP to mean much."""
+    small = {c: {d: n for d, n in per.items() if 0 < n < MIN_GROUND_TRUTH} for c, per in n_gt.items()}
+    small = {c: per for c, per in small.items() if per}
+    if small:
+        cells = "; ".join(f"{c} {', '.join(f'{d} {n}' for d, n in per.items())}" for c, per in small.items())
+        warnings.warn(f"AP on too little ground truth ({cells} objects): the devkit takes one threshold per object, "
+                      f"so below {MIN_GROUND_TRUTH} objects even a perfect detector scores (N - 1) / 40 AP_R40 "
+                      f"(2 objects: 2.5); evaluate more frames before reading these figures", stacklevel=3)
+    return small
 
 
 class _Prepared:
@@ -137,8 +157,9 @@ class _Prepared:
 
 
 def _fill(result: dict, intervals: dict, prep: _Prepared, classes, overlaps: dict, with_aos: bool,
-          weights: np.ndarray | None) -> None:
-    """Compute every (class, metric, difficulty) AP into ``result`` (and ``intervals``)."""
+          weights: np.ndarray | None, n_gt: dict | None = None) -> None:
+    """Compute every (class, metric, difficulty) AP into ``result`` (and ``intervals``); ``n_gt``
+    receives the valid ground truth of each (class, difficulty), as the 3D metric counts it."""
     for cls in classes:
         res_c, int_c = result.setdefault(cls, {}), intervals.setdefault(cls, {})
         for metric in overlaps:
@@ -150,6 +171,8 @@ def _fill(result: dict, intervals: dict, prep: _Prepared, classes, overlaps: dic
             for lvl, diff in enumerate(DIFFICULTIES):
                 st = class_stats(prep.gt, prep.det, pg, pd, ov, dc_ov, cls, lvl, overlaps[metric][cls])
                 has_gt = st.n_gt.sum() > 0
+                if n_gt is not None and metric == "3d":
+                    n_gt.setdefault(cls, {})[diff] = int(st.n_gt.sum())
                 aos_here = with_aos and metric == "bbox"
                 prec, aos = curves(st, None, aos_here)
                 boot = curves(st, weights, aos_here) if weights is not None and has_gt else (None, None)

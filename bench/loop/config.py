@@ -1,5 +1,6 @@
 """Config helpers of the loop: run names, the configuration key shared by seeds, and checking
-the command line so that an unknown key fails at start *listing the valid keys*.
+the command line so that an unknown key fails at start *listing the valid keys*, and a value of
+the wrong type at start naming the key, the value and the type (:mod:`bench.loop.schema`).
 
 Hydra already lists the options of a config group (``model=nope`` -> "Available options in
 'model': ..."); for a plain key with a typo (``trian.epochs=3``, ``train.epoch=3``) it only says
@@ -83,6 +84,8 @@ def explain_unknown_key(cfg: DictConfig, dotted: str) -> str:
             valid = sorted(node.keys()) if isinstance(node, DictConfig) else []
             return (f"unknown config key '{dotted}': '{part}' is not under {where}; valid keys there: "
                     f"{', '.join(map(str, valid)) or '(none: it is a value)'}. To add a new key use +{dotted}=...")
+        if depth == len(parts) - 1:
+            break  # the key exists; reading it would resolve interpolations such as ${hydra:...}
         node = node[part]
     return ""
 
@@ -114,11 +117,27 @@ def check_overrides(config_dir: str, config_name: str, argv: Sequence[str]) -> s
         return None
     finally:
         GlobalHydra.instance().clear()
+    from bench.loop.schema import type_problem
+
     for o in plain:
         msg = explain_unknown_key(cfg, o.key_or_group)
         if msg:
             return msg
+        for value in _values(o):  # every value of a sweep: its last job must not fail late
+            msg = type_problem(cfg, o.key_or_group, value)
+            if msg:
+                return msg
     return None
+
+
+def _values(o: Any) -> list[Any]:
+    """The parsed value(s) of an override (each element of a sweep)."""
+    if o.is_sweep_override():
+        try:
+            return list(o.sweep_iterator())
+        except Exception:  # noqa: BLE001 - e.g. an interval sweep: no finite list of values
+            return []
+    return [o.value()]
 
 
 def _first(o: Any) -> str:

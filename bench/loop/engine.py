@@ -201,7 +201,7 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
     Raises:
         NonFiniteLoss: naming the iteration, before the bad step touches the weights.
     """
-    from tqdm import tqdm
+    from bench.progress import progress_bar
 
     model.train()
     loss_fn = loss_fn or model.loss
@@ -209,7 +209,7 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
         seeding.set_rng_state(resume_rng)
     sums = dict(sums or {})
     done, frames, t0 = start_batch, 0, time.perf_counter()
-    bar = tqdm(total=num_batches, initial=start_batch, desc=desc, disable=not progress, unit="it",
+    bar = progress_bar(total=num_batches, initial=start_batch, desc=desc, disable=not progress, unit="it",
                dynamic_ncols=True, leave=False)
     stopped = False
     batches = iter(loader)
@@ -285,14 +285,13 @@ def predict_dataset(model: nn.Module, loader: Iterable, device: str, progress: b
 
     Returns: per frame ``(frame_id, FramePredictions on CPU, gt boxes (M, 7) on CPU)``.
     """
-    from tqdm import tqdm
-
+    from bench.progress import progress_bar
     from models.types import Detections, FramePredictions
 
     model.eval()
     out: list[tuple[str, Any, Tensor]] = []
     to_cpu = lambda d: Detections(d.boxes.float().cpu(), d.scores.float().cpu(), d.labels.cpu())  # noqa: E731
-    for batch in tqdm(loader, desc="predict", disable=not progress, unit="batch", leave=False, dynamic_ncols=True):
+    for batch in progress_bar(loader, desc="predict", disable=not progress, unit="batch", leave=False, dynamic_ncols=True):
         preds = model.predict(batch.to(device).points)
         for fid, p, gt in zip(batch.frame_ids, preds, batch.boxes):
             out.append((fid, FramePredictions(to_cpu(p.detections), to_cpu(p.candidates)), gt.cpu()))

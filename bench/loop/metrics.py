@@ -27,6 +27,9 @@ half-written file and a killed run is visibly not completed. Top-level keys::
                     bench.eval returns them (a top-level "intervals" key of the same nesting with
                     [low, high] leaves)
     val_frames      frames evaluated
+    skipped_frames  per split, what reading dropped: {"train": {...}, "val": {...}}, each
+                    {"nonfinite_points", "frames_with_nonfinite", "empty_frames"}
+                    (bench.data.dataset.KittiDataset.skipped; train's is also train.skipped_frames)
     fov_dropped_detections   detections dropped before AP as outside the camera's view (labels
                     cover only that view; bench.loop.evaluate)
     recall          {"ks": [K...], "ious": [0.5, 0.7],

@@ -338,8 +338,7 @@ def generate_training_set(out_dir: str | Path, num_frames: int = 300, seed: int 
     :func:`bench.synth.generate`: training/{velodyne,label_2,calib}, ImageSets/{train,val,trainval}.txt,
     plus ``ugv_leader_meta.json``). Frame i depends on (seed, i) only. ``workers`` is accepted for
     the data layer's call signature; frames are simulated in this process (~30 ms each)."""
-    from tqdm import tqdm
-
+    from bench.progress import progress_bar
     from bench.synth.generate import split_frames
 
     root = Path(out_dir)
@@ -349,7 +348,7 @@ def generate_training_set(out_dir: str | Path, num_frames: int = 300, seed: int 
     calib_text = kitti_calib().to_text()
     counts: dict[str, int] = {}
     points = 0
-    for i in tqdm(range(num_frames), desc="ugv_leader", unit="frame", disable=not progress):
+    for i in progress_bar(range(num_frames), desc="ugv_leader", unit="frame", disable=not progress):
         _, scan, labels = _training_frame(i, seed, sensor, leader_size)
         fid = f"{i:06d}"
         write_points(root / "training" / "velodyne" / f"{fid}.bin", scan.points)

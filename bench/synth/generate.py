@@ -135,7 +135,7 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
     Returns:
         summary dict (also stored in ``synth_meta.json``): frames, points and label counts.
     """
-    from tqdm import tqdm
+    from bench.progress import progress_bar
 
     if num_frames < 0:
         raise ValueError(f"num_frames must be >= 0, got {num_frames}")
@@ -160,7 +160,7 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     workers = max(1, min(workers, max(num_frames, 1)))
     results = []
-    bar = tqdm(total=num_frames, desc=f"synth {preset.name}", unit="frame", disable=not progress)
+    bar = progress_bar(total=num_frames, desc=f"synth {preset.name}", unit="frame", disable=not progress)
     if workers == 1:                              # in this process: leave its torch threads alone
         for i in range(num_frames):
             results.append(_write_frame(job, i))
