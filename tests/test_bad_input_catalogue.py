@@ -20,8 +20,8 @@ import subprocess
 import sys
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
@@ -45,7 +45,7 @@ def _env(**extra: str) -> dict[str, str]:
 
 def _cli(module: str, *args: str, cwd: Path, timeout: int = 300, **env: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, env=_env(**env), capture_output=True,
-                          text=True, timeout=timeout)
+                          text=True, timeout=timeout, check=False)
 
 
 def _raised(fn: Callable[[], object], exc: type[BaseException] = Exception) -> str:
@@ -192,6 +192,12 @@ def case_small_ground_truth(tmp_path: Path) -> tuple[str, list[str]]:
     result: dict = {}
     msg = _warned(lambda: result.update(evaluate([gt, gt], [pred, pred], bootstrap=0)), "too little ground truth")
     assert result["Car"]["3d"]["R40"]["easy"] == 2.5 and result["meta"]["small_ground_truth"]["Car"]["easy"] == 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for n in (1, 5, 20, 40, 41, 60):              # the cap docs/bad_input.md quotes: (N - 1) / 40
+            r = evaluate([gt] * n, [pred] * n, bootstrap=0, classes=("Car",))
+            assert r["Car"]["3d"]["R40"]["easy"] == pytest.approx(100 * min(n - 1, 40) / 40), n
+            assert bool(r["meta"]["small_ground_truth"]) == (n < 41)
     return msg, ["Car easy 2", "41 objects"]
 
 
@@ -453,7 +459,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
     out["multirun"] = subprocess.run(
         [sys.executable, "-m", "bench.train", "-m", "model=pointpillars_cpu,broken_channels",
          *_train_args(data, out["ref"]), f"hydra.searchpath=[file://{FIXTURE_CONFIGS}]"],
-        cwd=cwd, env=_env(), capture_output=True, text=True, timeout=600)
+        cwd=cwd, env=_env(), capture_output=True, text=True, timeout=600, check=False)
     args = [sys.executable, "-m", "bench.train", "model=pointpillars_cpu", *_train_args(data, out["faults"])]
     pointer = out["faults"] / "runs" / RUN / "checkpoints" / "latest.json"
     term = _start(args, cwd)
@@ -463,7 +469,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
     out["kill"] = {"stderr": _signal_after(kill, pointer, "epoch_002.pt", signal.SIGKILL), "rc": kill.returncode,
                    "record": _record(out["faults"])}
     out["resume"] = subprocess.run([*args, "resume=true"], cwd=cwd, env=_env(), capture_output=True, text=True,
-                                   timeout=600)
+                                   timeout=600, check=False)
     return out
 
 
@@ -526,15 +532,16 @@ def test_second_identical_run_refuses_naming_folder_and_process(runs: dict) -> N
     cwd, results = runs["cwd"], runs["cwd"] / "twice"
     run_dir = results / "runs" / RUN
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time\nfrom bench.loop.run_lock import hold\n"
-         "with hold(sys.argv[1]):\n    print('held', flush=True)\n    time.sleep(120)\n", str(run_dir)],
+        [sys.executable, "-c", ("import sys, time\nfrom bench.loop.run_lock import hold\n"
+                                "with hold(sys.argv[1]):\n    print('held', flush=True)\n    time.sleep(120)\n"),
+         str(run_dir)],
         cwd=cwd, env=_env(), stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
         (run_dir / "metrics.json").write_text('{"status": "running"}\n')
         proc = subprocess.run([sys.executable, "-m", "bench.train", "model=pointpillars_cpu",
                                *_train_args(cwd / "data", results)], cwd=cwd,
-                              env=_env(), capture_output=True, text=True, timeout=300)
+                              env=_env(), capture_output=True, text=True, timeout=300, check=False)
     finally:
         holder.kill()
         holder.wait()
