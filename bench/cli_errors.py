@@ -11,12 +11,14 @@ user shows every traceback, as Hydra documents.
 
 What counts as clear (:func:`is_clear_error`): Hydra's and OmegaConf's own configuration errors,
 and a ``ValueError``, ``KeyError``, ``OSError`` or ``RuntimeError`` raised from this project's
-code (the innermost frame is under ``bench/`` or ``models/``), where every such raise names the
-input at fault. The same types raised inside torch or another library are crashes: traceback.
+code (the innermost frame is under ``bench/`` or ``models/``; for an error from a DataLoader
+worker, the innermost frame of the worker's traceback), where every such raise names the input at
+fault. The same types raised inside torch or another library are crashes: traceback.
 """
 from __future__ import annotations
 
 import os
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -27,7 +29,24 @@ _OURS = tuple(str(REPO / d) + os.sep for d in ("bench", "models"))
 _FULL = "HYDRA_FULL_ERROR"
 
 
+_WORKER = "Original Traceback (most recent call last):"
+
+
+def _worker_origin(exc: BaseException) -> tuple[str, str] | None:
+    """(innermost file, original message) of an error a DataLoader worker raised: torch re-raises
+    it in the main process with the worker's traceback as text inside the message."""
+    text = str(exc)
+    if _WORKER not in text:
+        return None
+    files = re.findall(r'File "([^"]+)", line \d+', text)
+    last = text.strip().splitlines()[-1]
+    return (files[-1] if files else "", last.split(": ", 1)[-1])
+
+
 def _innermost_file(exc: BaseException) -> str:
+    origin = _worker_origin(exc)
+    if origin is not None:
+        return origin[0]
     tb = exc.__traceback__
     if tb is None:
         return ""
@@ -50,7 +69,9 @@ def is_clear_error(exc: BaseException) -> bool:
 
 def one_line(exc: BaseException) -> str:
     """'Error: <message> (HYDRA_FULL_ERROR=1 shows the traceback)' on a single line."""
-    msg = " ".join(str(exc.args[0] if isinstance(exc, KeyError) and exc.args else exc).split())
+    origin = _worker_origin(exc)
+    text = origin[1] if origin else str(exc.args[0] if isinstance(exc, KeyError) and exc.args else exc)
+    msg = " ".join(text.split())
     return f"Error: {msg or type(exc).__name__} ({_FULL}=1 shows the traceback)"
 
 

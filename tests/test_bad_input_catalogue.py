@@ -147,6 +147,26 @@ def case_gt_negative_size_in_training(tmp_path: Path) -> tuple[str, list[str]]:
     return _raised(lambda: ds[ds.frame_ids.index("000001")], kitti.KittiFormatError), [f"{label}:1", "negative size"]
 
 
+def case_gt_negative_size_in_a_loader_worker(tmp_path: Path) -> tuple[str, list[str]]:
+    """The same label read in a DataLoader worker (train=cpu has one): still one clear line."""
+    from torch.utils.data import DataLoader
+
+    from bench.cli_errors import is_clear_error, one_line
+    from bench.data.dataset import KittiDataset, collate
+
+    root = write_toy_root(tmp_path / "root", num_frames=2)
+    label = root / "training" / "label_2" / "000001.txt"
+    label.write_text(label.read_text().replace(" 1.5", " -1.5", 1))
+    loader = DataLoader(KittiDataset(root, "train", CLASS_NAMES, RANGE), batch_size=1, num_workers=1,
+                        collate_fn=collate)
+    with pytest.raises(kitti.KittiFormatError) as info:
+        next(iter(loader))
+    assert is_clear_error(info.value)
+    line = one_line(info.value)
+    assert "\n" not in line and "Traceback" not in line and "DataLoader worker" not in line, line
+    return line, [f"{label}:", "negative size", "HYDRA_FULL_ERROR=1"]
+
+
 def case_prediction_non_finite(tmp_path: Path) -> tuple[str, list[str]]:
     gt, pred = _label_set(tmp_path, [GT_LINE], [GT_LINE + " 0.9", GT_LINE + " nan"])
     msg = _raised(lambda: _evaluate_dirs(gt, pred), kitti.KittiFormatError)
