@@ -26,6 +26,7 @@ from bench.data.kitti import split_folder
 
 log = logging.getLogger(__name__)
 
+
 class DatasetNotFoundError(FileNotFoundError):
     """A dataset root that holds no dataset and cannot be generated."""
 
