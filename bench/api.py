@@ -176,6 +176,7 @@ class Report:
     memory: dict[str, Any]
     artifacts: dict[str, Any]
     fov_dropped_detections: int
+    skipped_frames: dict[str, Any]
 
 
 def evaluate(model: torch.nn.Module, dataset: Any, cfg: DictConfig, out_dir: str | Path,
@@ -188,7 +189,8 @@ def evaluate(model: torch.nn.Module, dataset: Any, cfg: DictConfig, out_dir: str
     assert block is not None  # a single process is always the main rank
     return Report(ap=block["ap"], recall=block["recall"], val_frames=block["val_frames"], speed=block["speed"],
                   memory={"inference": block["inference_memory"]}, artifacts=block["artifacts"],
-                  fov_dropped_detections=block["fov_dropped_detections"])
+                  fov_dropped_detections=block["fov_dropped_detections"],
+                  skipped_frames={"val": block["val_skipped_frames"]})
 
 
 def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir: str | Path | None = None,
@@ -211,7 +213,7 @@ def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir
               "dataset": cfg.dataset.name, "precision": precision,
               "bf16_stages": stages if precision == "bf16" else None, "device": engine.resolve_device(device),
               "ap": report.ap, "recall": report.recall, "val_frames": report.val_frames, "memory": report.memory,
-              "speed": report.speed, "artifacts": report.artifacts}
+              "speed": report.speed, "artifacts": report.artifacts, "skipped_frames": report.skipped_frames}
     atomic_write_json(out / "eval.json", record)
     return record
 

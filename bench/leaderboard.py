@@ -13,6 +13,7 @@ import hydra
 from hydra.utils import to_absolute_path
 from omegaconf import DictConfig, OmegaConf
 
+from bench.cli_errors import run_cli
 from bench.loop.leaderboard import build, render_csv, render_latex, render_markdown, write_all
 from bench.pose.tables import pose_tables, write_pose_tables
 
@@ -42,4 +43,4 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_cli(main)  # a clear error prints as one line

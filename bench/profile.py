@@ -13,6 +13,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from bench.cli_errors import run_cli
 from bench.configs import CONFIG_DIR
 from bench.loop.config import check_overrides, register_resolvers
 from bench.loop.profiling import profile
@@ -37,7 +38,7 @@ def cli() -> None:
     if problem:
         print(f"Error in the command line: {problem}", file=sys.stderr)
         sys.exit(2)
-    main()
+    run_cli(main)
 
 
 if __name__ == "__main__":

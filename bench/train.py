@@ -29,6 +29,7 @@ from omegaconf import DictConfig
 from torch.distributed.elastic.multiprocessing.errors import record as elastic_record
 
 from bench import distributed as D
+from bench.cli_errors import run_cli
 from bench.configs import CONFIG_DIR
 from bench.loop.config import check_overrides, register_resolvers
 from bench.loop.leaderboard import run_row_markdown
@@ -94,7 +95,7 @@ def cli(argv: Sequence[str] | None = None) -> None:
         print(f"Error in the command line: {problem}", file=sys.stderr)
         sys.exit(2)
     sys.argv[1:] = argv + _non_main_overrides()
-    main()
+    run_cli(main)  # a clear error prints as one line; HYDRA_FULL_ERROR=1 for the traceback
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 From the ground up (a module may import its own layer and the ones below, never one above)::
 
     core    bench.geometry, bench.io_atomic,   boxes, IoU, NMS, calibration; atomic files;
-            bench.configs                      where the Hydra configs lie
+            bench.configs, bench.progress      where the Hydra configs lie; progress output
     parts   models (the rest)                  stage types, encoders, backbones, heads, the Detector
     detectors  models.pointpillars, ...        one package per detector, assembled from the parts
     data    bench.data                         KITTI reading and writing, datasets, augmentation
@@ -11,7 +11,7 @@ From the ground up (a module may import its own layer and the ones below, never 
     eval    bench.eval                         metrics only: KITTI AP, recall, label files
     loop    bench.loop, bench.distributed      training, evaluation and profiling of one detector
     study   bench.pose                         the leader-follower pose study's parts
-    api     bench.api                          the Python API: train, evaluate, profile, load
+    api     bench.api, bench.cli_errors        the Python API: train, evaluate, profile, load; one-line errors
     apps    the command lines                  python -m bench.<app>: thin wrappers over the API
 
 Imports are read from the source (module level and inside functions alike), so a function-level
@@ -29,7 +29,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("core", ("bench.geometry", "bench.io_atomic", "bench.configs")),
+    ("core", ("bench.geometry", "bench.io_atomic", "bench.configs", "bench.progress")),
     ("parts", ("models",)),
     ("detectors", ("models.pointpillars", "models.pillarbin", "models.second_lite", "models.centerpoint",
                    "models.voxelnet", "models.sesame", "models.pv_rcnn")),
@@ -38,7 +38,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("eval", ("bench.eval",)),
     ("loop", ("bench.loop", "bench.distributed")),
     ("study", ("bench.pose",)),
-    ("api", ("bench.api",)),
+    ("api", ("bench.api", "bench.cli_errors")),
     ("apps", ("bench.train", "bench.profile", "bench.leaderboard", "bench.pose_study", "bench.export",
               "bench.eval.__main__", "bench.synth.__main__")),
 ]

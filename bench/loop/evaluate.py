@@ -258,6 +258,9 @@ def evaluate_detector(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, devi
         title = f"{cfg.model.name}: {metric.upper()} precision-recall (devkit's interpolated curve, val split)"
         if plots.pr_curves(run_dir / f"pr_{metric}.png", result["pr_curves"], metric, title=title):
             artifacts[f"pr_{metric}"] = f"pr_{metric}.png"
+    skipped = getattr(val_ds, "skipped", None)
+    if skipped and any(skipped.values()):
+        log.warning("val split: skipped while reading (counted, see metrics.json skipped_frames.val): %s", skipped)
     return {"ap": result["ap"], "recall": result["recall"], "val_frames": result["val_frames"],
             "fov_dropped_detections": result["fov_dropped_detections"], "inference_memory": mem.as_dict(),
-            "speed": speed, "artifacts": artifacts}
+            "speed": speed, "artifacts": artifacts, "val_skipped_frames": skipped}

@@ -43,6 +43,7 @@ from bench.loop.curve import LearningCurve, cpu_seconds, make_point
 from bench.loop.curve import Settings as CurveSettings
 from bench.loop.evaluate import evaluate_detector, score_val
 from bench.loop.memory import PeakMemory
+from bench.loop.run_lock import hold
 from bench.loop.signals import Interrupted, StopRequest
 
 log = logging.getLogger("bench.train")
@@ -242,6 +243,15 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
 
 def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = (),
                        experiment: str | None = None, command: Sequence[str] | None = None) -> dict[str, Any]:
+    """One run (:func:`_train_and_evaluate`), holding the run folder: a second identical run
+    refuses at start, naming the process that holds it (:mod:`bench.loop.run_lock`). Under
+    torchrun rank 0 holds it for all ranks."""
+    with hold(run_dir) if D.env_rank() == 0 else contextlib.nullcontext():
+        return _train_and_evaluate(cfg, run_dir, overrides, experiment, command)
+
+
+def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = (),
+                        experiment: str | None = None, command: Sequence[str] | None = None) -> dict[str, Any]:
     """One run: build, train (or resume), evaluate, and keep ``run_dir/metrics.json`` current.
 
     Returns the final metrics record. Re-raises any failure after recording it as ``failed``
@@ -303,6 +313,9 @@ def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] 
         ev = evaluate_detector(cfg, model, val_ds, device, run_dir, stop, ctx)
         if ev is not None:
             record["memory"]["inference"] = ev.pop("inference_memory")
+            # Per split: NaN/inf points dropped and empty clouds, in train and in val alike.
+            record["skipped_frames"] = {"train": record["train"].get("skipped_frames"),
+                                        "val": ev.pop("val_skipped_frames")}
             record.update(ev)
             record["artifacts"]["checkpoint"] = str(ckpt.latest(ckpt_dir).relative_to(run_dir))
             record.update(_finish_curve(cfg, lc, record, model, run_dir, time.perf_counter() - t_eval))

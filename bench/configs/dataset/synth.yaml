@@ -3,8 +3,12 @@
 # bench.synth into ${data_dir} and reused afterwards (bench.data.default.ensure_dataset). Each
 # frame has its road plane in training/planes/ (docs/data_fidelity.md).
 name: synth_hdl64_10hz
-root: ${data_dir}/synth_${.generate.sensor}_n${.generate.num_frames}_s${.generate.seed}
-# Keyword arguments of bench.synth.generate(out_dir=root, ...); remove the block to never generate.
+# Where the data is read from. Generation (below) writes only into cache_root, so a dataset.root
+# that does not exist is an error naming it; set dataset.cache_root=DIR to generate into DIR.
+root: ${.cache_root}
+cache_root: ${data_dir}/synth_${.generate.sensor}_n${.generate.num_frames}_s${.generate.seed}
+# Keyword arguments of bench.synth.generate(out_dir=cache_root, ...); remove the block to never generate.
+# A cached root made with other values is an error listing them (checked against its generate.json).
 generate:
   _target_: bench.synth.generate
   num_frames: 800
