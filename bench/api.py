@@ -34,6 +34,7 @@ from bench.loop.evaluate import evaluate_detector
 from bench.loop.profiling import profile as profile_detector
 from bench.loop.run import train_and_evaluate
 from models.inference import DEFAULT_BF16_STAGES
+from models.build import build_detector
 
 log = logging.getLogger("bench.api")
 register_resolvers()
@@ -159,7 +160,7 @@ def run_config(path: str | Path) -> tuple[Path, Path, DictConfig]:
 def load(path: str | Path, device: str = "cpu") -> Loaded:
     """The detector of a run folder or checkpoint file, weights loaded strictly, in eval mode."""
     file, run_dir, cfg = run_config(path)
-    model = engine.build_detector(cfg.model)
+    model = build_detector(cfg.model)
     source = ckpt.load_weights(model, file)
     return Loaded(model.to(engine.resolve_device(device)).eval(), cfg, run_dir, source)
 

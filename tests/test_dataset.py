@@ -14,7 +14,7 @@ from torch.utils.data import DataLoader
 
 from bench.data import kitti
 from bench.data.augment import GlobalAugment, rotate_scene, scale_scene, flip_scene_y
-from bench.data.dataset import KittiDataset, build_dataset, collate
+from bench.data.dataset import KittiDataset, collate, dataset_from_config
 from bench.data.default import DatasetNotFoundError, ensure_dataset
 from bench.data.gt_database import GTSampler, build_gt_database, database_dir
 from bench.data.types import CLASS_NAMES
@@ -296,12 +296,12 @@ def test_build_dataset_from_hydra_config_generates_synth(tmp_path):
         cfg = compose(overrides=["+dataset=synth_tiny", f"+data_dir={tmp_path}",
                                  "dataset.generate.num_frames=4", "+dataset.generate.workers=1",
                                  "+dataset.generate.progress=false"])
-    ds = build_dataset(cfg.dataset, training=True, seed=0)
+    ds = dataset_from_config(cfg.dataset, training=True, seed=0)
     assert ds.root == tmp_path / "synth_tiny_n4_s0" and len(ds) >= 1
     assert isinstance(ds.augment, GlobalAugment) and isinstance(ds.gt_sampling, GTSampler)
     s = ds[0]
     assert s.points.shape[1] == 4 and len(s.points) > 1000 and s.boxes.shape[1] == 7
-    val = build_dataset(cfg.dataset)
+    val = dataset_from_config(cfg.dataset)
     assert val.split == "val" and val.augment is None and val.gt_sampling is None
     assert ds.shuffle_points and not val.shuffle_points
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.multiprocessing as mp
+from models.build import build_detector
 from hydra import compose, initialize_config_dir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -71,7 +72,7 @@ def _train64(cfg, ckpt_dir: Path, ctx=None) -> dict[str, torch.Tensor]:
     seeding.seed_everything(int(cfg.seed))
     ds = _Float64(engine.build_dataset(cfg.dataset, cfg.dataset.train_split, cfg.model.point_cloud_range,
                                        train=True, seed=int(cfg.seed)))
-    model = engine.build_detector(cfg.model).double()
+    model = build_detector(cfg.model).double()
     if ctx is not None and ctx.distributed:
         model = D.sync_batchnorm(model, "cpu")
     stop = StopRequest()
@@ -113,7 +114,7 @@ def _param_names(cfg) -> list[str]:
     """Parameter names in the order of the optimizer's state (engine.build_optimizer's groups)."""
     from bench.loop import engine
 
-    named = [(n, p) for n, p in engine.build_detector(cfg.model).named_parameters() if p.requires_grad]
+    named = [(n, p) for n, p in build_detector(cfg.model).named_parameters() if p.requires_grad]
     return [n for n, p in named if p.ndim > 1] + [n for n, p in named if p.ndim <= 1]
 
 
@@ -177,7 +178,7 @@ def test_training_changed_the_weights(data_dir: Path, tmp_path: Path) -> None:
 
     cfg = _cfg(data_dir)
     seeding.seed_everything(int(cfg.seed))
-    fresh = engine.build_detector(cfg.model).state_dict()
+    fresh = build_detector(cfg.model).state_dict()
     trained = _train(cfg, tmp_path)["state"]
     changed = [k for k, v in fresh.items() if v.is_floating_point() and not torch.allclose(v.double(), trained[k])]
     assert len(changed) > 10

@@ -258,7 +258,7 @@ def collate(samples: Sequence[Sample]) -> Batch:
                  difficulty=[s.difficulty for s in samples])
 
 
-def build_dataset(dataset_cfg: Any, split: str | None = None, training: bool = False,
+def dataset_from_config(dataset_cfg: Any, split: str | None = None, training: bool = False,
                   seed: int | None = None) -> KittiDataset:
     """The dataset a config describes (generating the default synthetic data when needed).
 

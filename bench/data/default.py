@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 from hydra.utils import call
+from omegaconf import OmegaConf
 
 from bench.data.generated import check_generated, describe, write_record
 from bench.data.kitti import split_folder
@@ -135,13 +136,8 @@ def check_generation_asked(dataset_cfg: Any, root: Path) -> None:
 
 
 def _to_plain(node: Any) -> Mapping[str, Any]:
-    try:
-        from omegaconf import OmegaConf
-
-        if OmegaConf.is_config(node):
-            return OmegaConf.to_container(node, resolve=True)  # type: ignore[return-value]
-    except ImportError:  # pragma: no cover - omegaconf comes with hydra
-        pass
+    if OmegaConf.is_config(node):
+        return OmegaConf.to_container(node, resolve=True)  # type: ignore[return-value]
     return node
 
 

@@ -18,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from bench.data.dataset import collate, dataset_from_config
 from bench.loop import seeding
 from bench.loop.signals import StopRequest
 
@@ -42,19 +43,6 @@ def resolve_device(name: str) -> str:
     return name
 
 
-# ----------------------------------------------------------------------------- model
-
-def build_detector(model_cfg: DictConfig) -> nn.Module:
-    """The detector of a ``model`` config node (``model.detector`` has the ``_target_``)."""
-    try:
-        from models.build import build_detector as _build
-    except ImportError:  # the builder adds nothing we need when absent
-        from hydra.utils import instantiate
-
-        return instantiate(model_cfg.detector, _convert_="all")
-    return _build(model_cfg)
-
-
 # ----------------------------------------------------------------------------- data
 
 def build_dataset(dataset_cfg: DictConfig, split: str, point_cloud_range: Sequence[float], train: bool,
@@ -66,10 +54,8 @@ def build_dataset(dataset_cfg: DictConfig, split: str, point_cloud_range: Sequen
     depends on (seed, e, i) only (the dataset's ``set_epoch``), whatever the worker count, which
     is what makes a mid-epoch resume exact.
     """
-    from bench.data.dataset import build_dataset as _build
-
     cfg = OmegaConf.merge(dataset_cfg, {"point_cloud_range": list(point_cloud_range)})
-    return _build(cfg, split=split, training=train, seed=seed)
+    return dataset_from_config(cfg, split=split, training=train, seed=seed)
 
 
 class EpochSampler(Sampler[int]):
@@ -110,8 +96,7 @@ def make_loader(dataset: Dataset, batch_size: int, shuffle: bool, num_workers: i
     ``batch_size`` is then the per-rank batch. ``limit``: only the first ``limit`` frames of the
     epoch's order (e.g. ``eval.max_frames``), before splitting among ranks.
     """
-    if collate_fn is None:
-        from bench.data.dataset import collate as collate_fn
+    collate_fn = collate_fn or collate
     if hasattr(dataset, "set_epoch"):
         dataset.set_epoch(epoch)  # before the iterator pickles the dataset into the workers
     sampler = EpochSampler(len(dataset), seed, epoch, shuffle, start=start_batch * batch_size, rank=rank,

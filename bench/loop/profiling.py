@@ -30,6 +30,7 @@ from bench.loop.timing import count_parameters, measure_speed
 from bench.synth.generate import simulate_frame
 from bench.synth.sensors import get_sensor
 from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
+from models.build import build_detector
 
 log = logging.getLogger("bench.profile")
 
@@ -64,7 +65,7 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     seeding.seed_everything(int(cfg.seed))
-    model = engine.build_detector(cfg.model)
+    model = build_detector(cfg.model)
     source_ckpt = load_weights(model, to_absolute_path(str(cfg.checkpoint))) if cfg.checkpoint else "random weights (seed %d)" % cfg.seed
     model = model.to(device).eval()
     params = count_parameters(model)

@@ -45,6 +45,7 @@ from bench.loop.evaluate import evaluate_detector, score_val
 from bench.loop.memory import PeakMemory
 from bench.loop.run_lock import hold
 from bench.loop.signals import Interrupted, StopRequest
+from models.build import build_detector
 
 log = logging.getLogger("bench.train")
 
@@ -291,7 +292,7 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
         stack.enter_context(raw_stop)
         lc = LearningCurve(CurveSettings.from_config(cfg))  # its keys fail here, before any work
         train_ds, val_ds = _build_datasets(cfg, ctx)
-        model = engine.build_detector(cfg.model)
+        model = build_detector(cfg.model)
         if ctx.distributed and cfg.dist.sync_bn:
             model = D.sync_batchnorm(model, device)
         model = model.to(device)
