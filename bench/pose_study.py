@@ -98,15 +98,19 @@ def model_names(cfg: DictConfig) -> list[str]:
     return names
 
 
+def training_overrides(cfg: DictConfig, model: str, dataset_choice: str) -> list[str]:
+    """The ``python -m bench.train`` overrides that train ``model`` for the study."""
+    return [f"model={model}", f"dataset={dataset_choice}", f"train={cfg.train.preset}", f"seed={cfg.seed}",
+            f"results_dir={Path(to_absolute_path(str(cfg.results_dir)))}",
+            f"data_dir={Path(to_absolute_path(str(cfg.data_dir)))}", f"device={cfg.device}",
+            *[str(o) for o in cfg.train.overrides]]
+
+
 def train_run(cfg: DictConfig, model: str, dataset_choice: str) -> Path:
     """Train ``model`` on the study's dataset with the loop (:func:`bench.api.train`, the run
     folder and name ``python -m bench.train`` would give); returns its checkpoint. A completed
     run of the same name is reused unless ``train.retrain``."""
-    overrides = [f"model={model}", f"dataset={dataset_choice}", f"train={cfg.train.preset}", f"seed={cfg.seed}",
-                 f"results_dir={Path(to_absolute_path(str(cfg.results_dir)))}",
-                 f"data_dir={Path(to_absolute_path(str(cfg.data_dir)))}", f"device={cfg.device}",
-                 *[str(o) for o in cfg.train.overrides]]
-    run = api.train(overrides, reuse_completed=not cfg.train.retrain)
+    run = api.train(training_overrides(cfg, model, dataset_choice), reuse_completed=not cfg.train.retrain)
     if run.status != "completed" or run.checkpoint is None:
         raise RuntimeError(f"training {model} ended {run.status}; see {run.run_dir}/metrics.json")
     return run.checkpoint

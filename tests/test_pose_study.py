@@ -86,8 +86,10 @@ def test_default_config_is_the_cpu_sized_study():
 
 
 def test_training_run_name_follows_the_loops_naming():
-    """The study finds the loop's checkpoints by the loop's own run-name rule."""
-    from bench.pose_study import train_run_name
+    """The study trains through the API with the loop's own run-name rule (one rule)."""
+    from bench import api
+    from bench.pose_study import training_overrides
 
     cfg = _compose()
-    assert train_run_name("pointpillars_cpu", cfg) == "pointpillars_cpu_ugv_leader_s0__train.epochs=10,train=cpu"
+    name = api.compose("train", training_overrides(cfg, "pointpillars_cpu", "ugv_leader")).run_name
+    assert name == "pointpillars_cpu_ugv_leader_s0__train.epochs=10,train=cpu"
