@@ -10,7 +10,7 @@ from models.build import build_detector, compose_model
 from models.detector import Detector
 from models.types import FramePredictions
 
-CPU_MODELS = ["pointpillars_cpu", "second_lite_cpu", "centerpoint_cpu", "pillarbin_cpu"]
+CPU_MODELS = ["pointpillars_cpu", "second_lite_cpu", "centerpoint_cpu", "pillarbin_cpu", "voxelnet_cpu"]
 # A 25.6 x 25.6 m range keeps these tests fast; every config derives its grids from it.
 SMALL = ["model.point_cloud_range=[0.0,-12.8,-3.0,25.6,12.8,1.0]"]
 

@@ -27,7 +27,7 @@ CLASSES = ["Car", "Pedestrian", "Cyclist"]
 RANGE = [0.0, -12.8, -3.0, 25.6, 12.8, 1.0]
 # AdamW steps (lr 3e-3). Measured here: pointpillars_cpu clears 0.7 IoU within ~45 steps, the
 # two spconv models from ~60 (centerpoint_cpu only just, 0.715); 90 leaves them a margin.
-STEPS = {"pointpillars_cpu": 45, "second_lite_cpu": 90, "centerpoint_cpu": 90}
+STEPS = {"pointpillars_cpu": 45, "second_lite_cpu": 90, "centerpoint_cpu": 90, "voxelnet_cpu": 90}
 GROUND_Z = -1.4          # points below are ground returns (HDL-64 preset mounted at 1.73 m)
 
 

@@ -7,12 +7,23 @@ inside spconv. The stream is unused for CPU work, so when CUDA is not available 
 ``spconv.pytorch.ops.get_current_stream`` with one that returns 0 (the null stream). Where CUDA
 is available nothing is changed. ``tests/test_encoders.py`` checks the patched ops against a
 dense ``conv3d`` reference (outputs and gradients).
+
+Second, on every machine: spconv 2.3.8's CPU gather-GEMM-scatter (``ops.indice_conv`` and
+``ops.indice_conv_backward``) races when torch has more than one intra-op thread: outputs and
+input gradients of ``SparseConv3d`` and ``SubMConv3d`` differ from run to run and from a dense
+``conv3d`` at a few sites a call (``results/spconv_cpu_race/``). :func:`apply_spconv_thread_guard`
+runs those two ops on one thread for CPU tensors (CUDA tensors are untouched);
+``tests/test_spconv_threads.py`` checks the result against ``conv3d`` with two threads.
 """
 from __future__ import annotations
+
+import functools
+from typing import Any, Callable
 
 import torch
 
 _applied = False
+_guarded = False
 
 
 def _null_stream() -> int:
@@ -22,6 +33,7 @@ def _null_stream() -> int:
 def apply_spconv_cpu_shim() -> bool:
     """Patch spconv for CPU backward if CUDA is unavailable; idempotent. Returns whether it is applied."""
     global _applied
+    apply_spconv_thread_guard()
     if _applied:
         return True
     if torch.cuda.is_available():
@@ -35,3 +47,36 @@ def apply_spconv_cpu_shim() -> bool:
 
 def shim_applied() -> bool:
     return _applied
+
+
+def _one_thread_on_cpu(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn(features, ...)`` run with one intra-op thread when ``features`` is a CPU tensor."""
+    @functools.wraps(fn)
+    def wrapped(features: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
+        threads = torch.get_num_threads()
+        if features.is_cuda or threads == 1:
+            return fn(features, *args, **kwargs)
+        torch.set_num_threads(1)
+        try:
+            return fn(features, *args, **kwargs)
+        finally:
+            torch.set_num_threads(threads)
+    return wrapped
+
+
+def apply_spconv_thread_guard() -> bool:
+    """Run spconv's CPU ``indice_conv`` / ``indice_conv_backward`` single-threaded (see the module
+    doc); idempotent. Returns whether it is applied."""
+    global _guarded
+    if _guarded:
+        return True
+    import spconv.pytorch.ops as ops
+
+    ops.indice_conv = _one_thread_on_cpu(ops.indice_conv)
+    ops.indice_conv_backward = _one_thread_on_cpu(ops.indice_conv_backward)
+    _guarded = True
+    return True
+
+
+def thread_guard_applied() -> bool:
+    return _guarded
