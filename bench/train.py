@@ -356,6 +356,12 @@ def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] 
 def _build_datasets(cfg: DictConfig, ctx: D.DistContext) -> tuple[Any, Any]:
     """Train and val datasets; under torchrun the main rank builds first (it may generate the
     synthetic data on first use) while the others wait, so no two ranks generate at once."""
+    want, have = int(cfg.model.get("num_point_features", 4)), int(cfg.dataset.get("num_features", 4))
+    if want != have:   # painted (SeSame) models read 8 columns, plain clouds have 4
+        raise ValueError(f"model {cfg.model.name} reads {want} features a point (model.num_point_features) but "
+                         f"dataset {cfg.dataset.name} has {have} (dataset.num_features); painted models need a "
+                         f"painted dataset (e.g. dataset=synth_painted_gt) and plain ones a plain dataset")
+
     def build() -> tuple[Any, Any]:
         return (engine.build_dataset(cfg.dataset, cfg.dataset.train_split, cfg.model.point_cloud_range, train=True,
                                      seed=int(cfg.seed)),

@@ -243,8 +243,10 @@ def build_dataset(dataset_cfg: Any, split: str | None = None, training: bool = F
     from hydra.utils import instantiate
 
     from bench.data.default import ensure_dataset
+    from bench.data.painting import ensure_painted
 
-    root = ensure_dataset(dataset_cfg)
+    # A ``paint`` block (configs/dataset/*painted*.yaml) reads clouds that carry semantic classes.
+    root = ensure_painted(dataset_cfg) if dataset_cfg.get("paint") else ensure_dataset(dataset_cfg)
     split = split or (dataset_cfg.get("train_split", "train") if training else dataset_cfg.get("val_split", "val"))
     augment = gt_sampling = None
     if training:

@@ -6,6 +6,7 @@
       training/velodyne/NNNNNN.bin   float32 (x, y, z, reflectance), LiDAR frame, front sector
       training/label_2/NNNNNN.txt    KITTI label rows (see bench.synth.labels)
       training/calib/NNNNNN.txt      KITTI calib (see bench.synth.camera)
+      training/labels/NNNNNN.label   per-point SemanticKITTI labels (see bench.synth.semantic)
       training/image_2/NNNNNN.png    only with write_images=True: a depth/intensity render
       ImageSets/train.txt, val.txt   a deterministic split (val_fraction of the frames)
       ImageSets/trainval.txt         all frames
@@ -34,6 +35,7 @@ from bench.synth.labels import MIN_HEIGHT_PX, MIN_POINTS, label_objects
 from bench.synth.raycast import Scan, cast
 from bench.synth.sampling import SceneConfig, sample_scene
 from bench.synth.scene import Scene
+from bench.synth.semantic import semantic_labels, write_semantic_labels
 from bench.synth.sensors import SensorPreset, get_sensor
 
 
@@ -76,6 +78,7 @@ def _write_frame(job: _Job, index: int) -> tuple[int, int, dict[str, int]]:
     root, name = Path(job.root) / "training", f"{index:06d}"
     write_points(root / "velodyne" / f"{name}.bin", frame.scan.points)
     write_label(root / "label_2" / f"{name}.txt", frame.labels)
+    write_semantic_labels(root / "labels" / f"{name}.label", semantic_labels(frame.scene, frame.scan.hit))
     atomic_write_text(root / "calib" / f"{name}.txt", kitti_calib().to_text())
     if job.write_images:
         import cv2
@@ -151,7 +154,7 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
                            f"known: {sorted(SceneConfig.__dataclass_fields__)}")
         scene_config = SceneConfig(**dict(scene_config))
     root = Path(out_dir)
-    dirs = ["velodyne", "label_2", "calib"] + (["image_2"] if write_images else [])
+    dirs = ["velodyne", "label_2", "calib", "labels"] + (["image_2"] if write_images else [])
     for d in dirs:
         (root / "training" / d).mkdir(parents=True, exist_ok=True)
     (root / "ImageSets").mkdir(parents=True, exist_ok=True)

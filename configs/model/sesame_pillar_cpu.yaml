@@ -1,0 +1,14 @@
+# SeSame-pillar, CPU-sized (O, Yang & Huh, ACCV 2024; HAMA-DL-dev/SeSame detector/tools/cfgs/kitti_models/pointpillar_sem_painted.yaml):
+# configs/model/pointpillars_cpu.yaml fed painted points - x, y, z, r + one-hot [background, car,
+# pedestrian, cyclist], 8 features - from a painted dataset (dataset=synth_painted_gt,
+# kitti_painted; bench/data/painting.py). Everything else as pointpillars_cpu.
+defaults:
+  - pointpillars_cpu
+  - _self_
+
+name: sesame_pillar_cpu
+num_point_features: 8
+
+detector:
+  encoder:
+    num_point_features: ${model.num_point_features}
