@@ -98,3 +98,26 @@ def test_sesame_configs_train_on_painted_points(root: Path, name: str):
     loss = det.train().loss([pts], [box], [torch.tensor([0])])["loss"]
     loss.backward()
     assert torch.isfinite(loss)
+
+
+@pytest.mark.slow
+def test_smoke_training_on_the_painted_tiny_set(tmp_path: Path):
+    """bench.train end to end on painted clouds: painting, the 8-column GT database, augmentation,
+    evaluation and the speed block all take the 8 features."""
+    import json
+    import os
+    import subprocess
+    import sys
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(repo), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "bench.train", "model=sesame_pillar_cpu", "train=smoke",
+                           "dataset=synth_tiny_painted_gt", f"data_dir={tmp_path / 'data'}",
+                           f"results_dir={tmp_path / 'results'}", "threads=1"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run = tmp_path / "results" / "runs" / "sesame_pillar_cpu_synth_tiny_painted_gt_s0__train=smoke"
+    rec = json.loads((run / "metrics.json").read_text())
+    assert rec["status"] == "completed" and rec["speed"]["latency_ms"]["median"] > 0
+    root = tmp_path / "data" / "synth_tiny_n24_s0"
+    assert len(list((root / "training" / "velodyne_painted_gt").glob("*.bin"))) == 24
+    assert any("velodyne_painted_gt" in p.name for p in (root / "gt_database").iterdir())
