@@ -36,8 +36,11 @@ register_resolvers()
 
 
 def load_clouds(points: str | Sequence[str] | None, synthetic: DictConfig | dict,
-                point_cloud_range: Sequence[float]) -> tuple[list[torch.Tensor], str]:
-    """The clouds to time, each (N, 4) float32, and where they come from.
+                point_cloud_range: Sequence[float], num_features: int = 4) -> tuple[list[torch.Tensor], str]:
+    """The clouds to time, each (N, num_features) float32, and where they come from.
+
+    ``num_features`` 8 (painted models, SeSame): files are read as painted clouds; synthetic frames
+    are painted with the simulator's own semantics (so no segmentation cost is included).
 
     Real files are read with :func:`bench.data.kitti.read_points` (errors name the file); no
     cropping is applied (the voxelizer drops what is out of range, as in deployment).
@@ -53,14 +56,22 @@ def load_clouds(points: str | Sequence[str] | None, synthetic: DictConfig | dict
             path = Path(to_absolute_path(str(p)))
             if not path.is_file():
                 raise FileNotFoundError(f"points={p}: {path} does not exist (give a KITTI velodyne .bin)")
-            clouds.append(torch.from_numpy(read_points(path)))
+            clouds.append(torch.from_numpy(read_points(path, num_features)))
         return clouds, "files: " + ", ".join(map(str, paths))
     from bench.synth.generate import simulate_frame
     from bench.synth.sensors import get_sensor
 
     sensor = get_sensor(str(synthetic["sensor"]))
-    clouds = [torch.from_numpy(simulate_frame(i, sensor, seed=int(synthetic["seed"])).scan.points[:, :4].copy())
-              for i in range(int(synthetic["frames"]))]
+    frames = [simulate_frame(i, sensor, seed=int(synthetic["seed"])) for i in range(int(synthetic["frames"]))]
+    clouds = [torch.from_numpy(f.scan.points[:, :4].copy()) for f in frames]
+    if num_features != 4:
+        from bench.data.painting import PAINTED_FEATURES, paint
+        from bench.synth.semantic import detection_classes, semantic_labels
+        if num_features != PAINTED_FEATURES:
+            raise ValueError(f"model.num_point_features={num_features}: synthetic frames have 4 or, painted, "
+                             f"{PAINTED_FEATURES} features")
+        clouds = [torch.from_numpy(paint(c.numpy(), detection_classes(semantic_labels(f.scene, f.scan.hit))))
+                  for c, f in zip(clouds, frames)]
     return clouds, f"synthetic: bench.synth {synthetic['sensor']} seed {synthetic['seed']}"
 
 
@@ -97,7 +108,8 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     model = model.to(device).eval()
     params = count_parameters(model)
     points = OmegaConf.to_container(cfg.points) if isinstance(cfg.points, ListConfig) else cfg.points
-    clouds, source = load_clouds(points, cfg.synthetic, list(cfg.model.point_cloud_range))
+    clouds, source = load_clouds(points, cfg.synthetic, list(cfg.model.point_cloud_range),
+                                 int(cfg.model.get("num_point_features", 4)))
     clouds = [c.to(device) for c in clouds]
     runner: torch.nn.Module = model
     if cfg.fast_path or cfg.precision != "fp32":

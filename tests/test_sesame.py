@@ -121,3 +121,14 @@ def test_smoke_training_on_the_painted_tiny_set(tmp_path: Path):
     root = tmp_path / "data" / "synth_tiny_n24_s0"
     assert len(list((root / "training" / "velodyne_painted_gt").glob("*.bin"))) == 24
     assert any("velodyne_painted_gt" in p.name for p in (root / "gt_database").iterdir())
+
+
+def test_profile_clouds_for_a_painted_model_are_painted_with_the_simulators_semantics():
+    from bench.profile import load_clouds
+    (cloud,), source = load_clouds(None, {"sensor": "hdl64", "seed": 0, "frames": 1}, [0, -40, -3, 70.4, 40, 1], 8)
+    frame = simulate_frame(0, get_sensor("hdl64"), seed=0)
+    assert cloud.shape == (len(frame.scan.points), 8) and torch.all(cloud[:, 4:].sum(1) == 1)
+    cls = detection_classes(semantic_labels(frame.scene, frame.scan.hit))
+    assert torch.equal(cloud[:, 4:].argmax(1), torch.from_numpy(cls))
+    with pytest.raises(ValueError, match="num_point_features=6"):
+        load_clouds(None, {"sensor": "hdl64", "seed": 0, "frames": 1}, [0, -40, -3, 70.4, 40, 1], 6)
