@@ -115,8 +115,8 @@ hydra:
     - model=pointpillars_cpu,voxelnet_cpu,voxelnet
     - points=../shared/kitti_samples/training/velodyne_reduced/000134.bin
     - device=cpu
-    - warmup=2
-    - iterations=10
+    - warmup=3
+    - iterations=20
     - results_dir=results/profile_voxelnet
   job:
     name: profile
@@ -184,8 +184,8 @@ synthetic:
   frames: 5
   sensor: hdl64
   seed: 0
-warmup: 2
-iterations: 10
+warmup: 3
+iterations: 20
 threads: null
 results_dir: results/profile_voxelnet
 run_name: profile_${model.name}_${device_kind:${device}}_${precision}${run_suffix:${hydra:job.override_dirname}}

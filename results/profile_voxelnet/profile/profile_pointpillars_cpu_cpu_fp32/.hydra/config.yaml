@@ -10,8 +10,8 @@ synthetic:
   frames: 5
   sensor: hdl64
   seed: 0
-warmup: 2
-iterations: 10
+warmup: 3
+iterations: 20
 threads: null
 results_dir: results/profile_voxelnet
 run_name: profile_${model.name}_${device_kind:${device}}_${precision}${run_suffix:${hydra:job.override_dirname}}

@@ -115,8 +115,8 @@ hydra:
     - model=voxelnet
     - points=../shared/kitti_samples/training/velodyne_reduced/000134.bin
     - device=cpu
-    - warmup=2
-    - iterations=10
+    - warmup=3
+    - iterations=20
     - results_dir=results/profile_voxelnet
   job:
     name: profile

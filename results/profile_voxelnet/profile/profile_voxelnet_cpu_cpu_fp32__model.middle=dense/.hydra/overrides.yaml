@@ -1,0 +1,7 @@
+- model=voxelnet_cpu
+- model.middle=dense
+- points=../shared/kitti_samples/training/velodyne_reduced/000134.bin
+- device=cpu
+- warmup=3
+- iterations=20
+- results_dir=results/profile_voxelnet
