@@ -14,7 +14,12 @@ from bench.data import kitti
 from bench.data.painting import PAINTED_FEATURES, ensure_painted, paint_root
 from bench.geometry.boxes import points_in_boxes
 from bench.synth.generate import generate, simulate_frame
-from bench.synth.semantic import SEMANTIC_KITTI_IDS, detection_classes, read_semantic_labels, semantic_labels
+from bench.synth.semantic import (
+    SEMANTIC_KITTI_IDS,
+    detection_classes,
+    read_semantic_labels,
+    semantic_labels,
+)
 from bench.synth.sensors import get_sensor
 from models.build import build_detector, compose_model
 
@@ -113,7 +118,7 @@ def test_smoke_training_on_the_painted_tiny_set(tmp_path: Path):
     proc = subprocess.run([sys.executable, "-m", "bench.train", "model=sesame_pillar_cpu", "train=smoke",
                            "dataset=synth_tiny_painted_gt", f"data_dir={tmp_path / 'data'}",
                            f"results_dir={tmp_path / 'results'}", "threads=1"],
-                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     run = tmp_path / "results" / "runs" / "sesame_pillar_cpu_synth_tiny_painted_gt_s0__train=smoke"
     rec = json.loads((run / "metrics.json").read_text())
@@ -125,7 +130,7 @@ def test_smoke_training_on_the_painted_tiny_set(tmp_path: Path):
 
 def test_profile_clouds_for_a_painted_model_are_painted_with_the_simulators_semantics():
     from bench.profile import load_clouds
-    (cloud,), source = load_clouds(None, {"sensor": "hdl64", "seed": 0, "frames": 1}, [0, -40, -3, 70.4, 40, 1], 8)
+    (cloud,), _ = load_clouds(None, {"sensor": "hdl64", "seed": 0, "frames": 1}, [0, -40, -3, 70.4, 40, 1], 8)
     frame = simulate_frame(0, get_sensor("hdl64"), seed=0)
     assert cloud.shape == (len(frame.scan.points), 8) and torch.all(cloud[:, 4:].sum(1) == 1)
     cls = detection_classes(semantic_labels(frame.scene, frame.scan.hit))

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 spconv = pytest.importorskip("spconv.pytorch", reason="spconv not installed (pip install -e '.[spconv]')")
-from models.encoders import spconv_shim  # noqa: E402
+from models.encoders import spconv_shim
 
 
 @pytest.fixture

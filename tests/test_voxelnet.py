@@ -20,7 +20,11 @@ from models.encoders.voxelize import Voxelizer
 from models.types import Voxels
 
 pytest.importorskip("spconv.pytorch", reason="the sparse middle needs spconv (pip install -e '.[spconv]')")
-from models.encoders.voxelnet import StackedVFE, VoxelNetEncoder, voxelnet_point_features  # noqa: E402
+from models.encoders.voxelnet import (
+    StackedVFE,
+    VoxelNetEncoder,
+    voxelnet_point_features,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 RANGE = [0.0, -3.2, -3.0, 6.4, 3.2, 1.0]
@@ -214,12 +218,12 @@ def test_anchor_targets_decode_to_their_ground_truth_on_the_voxelnet_grid():
 
 
 @pytest.mark.slow
-def test_smoke_training_run_and_profile(tmp_path: Path):
+def test_smoke_training_run(tmp_path: Path):
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     common = [f"data_dir={tmp_path / 'data'}", f"results_dir={tmp_path / 'results'}", "threads=1"]
     proc = subprocess.run([sys.executable, "-m", "bench.train", "model=voxelnet_cpu", "train=smoke",
                            "dataset=synth_tiny", *common], cwd=tmp_path, env=env, capture_output=True, text=True,
-                          timeout=600)
+                          timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rec = json.loads((tmp_path / "results" / "runs" / "voxelnet_cpu_synth_tiny_s0__train=smoke" / "metrics.json").read_text())
     assert rec["status"] == "completed" and len(rec["train"]["loss_history"]) == 2

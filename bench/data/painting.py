@@ -27,7 +27,11 @@ from omegaconf import OmegaConf
 from bench.data import kitti
 from bench.data.default import ensure_dataset, file_lock
 from bench.data.kitti import split_folder
-from bench.synth.semantic import DETECTION_CLASSES, detection_classes, read_semantic_labels
+from bench.synth.semantic import (
+    DETECTION_CLASSES,
+    detection_classes,
+    read_semantic_labels,
+)
 
 PAINTED_FEATURES = kitti.POINT_FEATURES + len(DETECTION_CLASSES)
 """Columns of a painted point: x, y, z, r + the 4-class one-hot."""

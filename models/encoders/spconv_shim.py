@@ -18,7 +18,8 @@ runs those two ops on one thread for CPU tensors (CUDA tensors are untouched);
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 
@@ -38,7 +39,7 @@ def apply_spconv_cpu_shim() -> bool:
         return True
     if torch.cuda.is_available():
         return False
-    import spconv.pytorch.ops as ops
+    from spconv.pytorch import ops
 
     ops.get_current_stream = _null_stream
     _applied = True
@@ -70,7 +71,7 @@ def apply_spconv_thread_guard() -> bool:
     global _guarded
     if _guarded:
         return True
-    import spconv.pytorch.ops as ops
+    from spconv.pytorch import ops
 
     ops.indice_conv = _one_thread_on_cpu(ops.indice_conv)
     ops.indice_conv_backward = _one_thread_on_cpu(ops.indice_conv_backward)

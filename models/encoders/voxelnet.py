@@ -26,7 +26,7 @@ Three implementations with one state dict (weights in spconv's (out, kz, ky, kx,
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F

@@ -15,10 +15,10 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-import spconv.pytorch as spconv  # noqa: E402
-import spconv.pytorch.ops as ops  # noqa: E402
+import spconv.pytorch as spconv
+from spconv.pytorch import ops
 
-from models.encoders import spconv_shim  # noqa: E402
+from models.encoders import spconv_shim
 
 CASES = {"SubMConv3d": (True, (1, 1, 1), (1, 1, 1)), "SparseConv3d pad 1": (False, (1, 1, 1), (1, 1, 1)),
          "SparseConv3d pad (0,1,1)": (False, (0, 1, 1), (1, 1, 1)), "SparseConv3d stride (2,1,1)": (False, (1, 1, 1), (2, 1, 1))}
