@@ -84,7 +84,7 @@ def test_missing_or_mismatched_labels_name_the_file(root: Path, tmp_path: Path):
 
 
 def test_model_and_dataset_features_must_agree():
-    from bench.train import _build_datasets
+    from bench.loop.run import _build_datasets
     cfg = OmegaConf.create({"model": {"name": "sesame_pillar_cpu", "num_point_features": 8},
                             "dataset": {"name": "synth_hdl64", "num_features": 4}})
     with pytest.raises(ValueError, match="reads 8 features.*has 4.*dataset=synth_painted_gt"):
@@ -129,7 +129,7 @@ def test_smoke_training_on_the_painted_tiny_set(tmp_path: Path):
 
 
 def test_profile_clouds_for_a_painted_model_are_painted_with_the_simulators_semantics():
-    from bench.profile import load_clouds
+    from bench.loop.profiling import load_clouds
     (cloud,), _ = load_clouds(None, {"sensor": "hdl64", "seed": 0, "frames": 1}, [0, -40, -3, 70.4, 40, 1], 8)
     frame = simulate_frame(0, get_sensor("hdl64"), seed=0)
     assert cloud.shape == (len(frame.scan.points), 8) and torch.all(cloud[:, 4:].sum(1) == 1)

@@ -209,7 +209,7 @@ def test_anchor_targets_decode_to_their_ground_truth_on_the_voxelnet_grid():
     det = build_detector(compose_model("voxelnet_cpu"))
     head = det.head
     gt = torch.tensor([[20.3, 3.1, -0.8, 4.1, 1.7, 1.5, 0.4], [35.0, -10.2, -0.9, 3.7, 1.6, 1.6, -1.2]])
-    labels, targets = head.targets([gt], [torch.tensor([0, 0])])
+    labels, targets = head.assign_targets([gt], [torch.tensor([0, 0])])
     pos = labels[0] > 0
     assert pos.sum() >= 2
     decoded = head.coder.decode(targets[0][pos], head.anchors[pos])

@@ -2,7 +2,7 @@
 
 A painted frame is ``training/<velodyne_dir>/NNNNNN.bin`` with 8 float32 columns per point:
 x, y, z, reflectance and a one-hot [background, car, pedestrian, cyclist]
-(:data:`bench.synth.semantic.DETECTION_CLASSES`), in the order of the source cloud. The classes
+(:data:`bench.data.semantic_kitti.DETECTION_CLASSES`), in the order of the source cloud. The classes
 come from SemanticKITTI-layout ``.label`` files in ``training/<labels_dir>/``:
 
 * ``labels`` on a simulated root: the simulator's ground truth (the upper bound of painting);
@@ -27,7 +27,7 @@ from omegaconf import OmegaConf
 from bench.data import kitti
 from bench.data.default import ensure_dataset, file_lock
 from bench.data.kitti import split_folder
-from bench.synth.semantic import (
+from bench.data.semantic_kitti import (
     DETECTION_CLASSES,
     detection_classes,
     read_semantic_labels,
