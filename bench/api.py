@@ -33,8 +33,8 @@ from bench.loop.config import register_resolvers
 from bench.loop.evaluate import evaluate_detector
 from bench.loop.profiling import profile as profile_detector
 from bench.loop.run import train_and_evaluate
-from models.inference import DEFAULT_BF16_STAGES
 from models.build import build_detector
+from models.inference import DEFAULT_BF16_STAGES
 
 log = logging.getLogger("bench.api")
 register_resolvers()

@@ -24,6 +24,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
+from hydra.errors import HydraException
+from omegaconf.errors import OmegaConfBaseException
+
 REPO = Path(__file__).resolve().parents[1]
 _OURS = tuple(str(REPO / d) + os.sep for d in ("bench", "models"))
 _FULL = "HYDRA_FULL_ERROR"
@@ -57,9 +60,6 @@ def _innermost_file(exc: BaseException) -> str:
 
 def is_clear_error(exc: BaseException) -> bool:
     """True for an error whose message names what is wrong (see the module docstring)."""
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
     if isinstance(exc, (HydraException, OmegaConfBaseException)):
         return True
     if isinstance(exc, IndexError) or not isinstance(exc, (ValueError, KeyError, OSError, RuntimeError)):

@@ -33,6 +33,7 @@ from typing import Any, Callable, Hashable, Sequence
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel as DDP
 
 
 @dataclass(frozen=True)
@@ -283,7 +284,6 @@ def wrap_ddp(model: nn.Module, ctx: DistContext) -> Callable[..., dict[str, Tens
     """
     if not ctx.distributed:
         return LossForward(model, ctx.rank) if os.environ.get("BENCH_DIST_FAIL") else model.loss
-    from torch.nn.parallel import DistributedDataParallel as DDP
 
     ids = [ctx.local_rank] if ctx.device.startswith("cuda") else None
     return DDP(LossForward(model, ctx.rank), device_ids=ids, find_unused_parameters=True)

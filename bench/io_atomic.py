@@ -20,6 +20,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
+import torch
+
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
            "atomic_torch_save", "json_safe"]
 
@@ -104,7 +106,5 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int = 2) -> Non
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
     """``torch.save(obj, path)`` atomically (a checkpoint is either the old one or the new one)."""
-    import torch  # local: keep this module importable without torch for light tools
-
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)

@@ -12,6 +12,8 @@ import sys
 from collections.abc import Iterable
 from typing import Any, TextIO
 
+from tqdm import tqdm
+
 PROGRESS_INTERVAL_S = float(os.environ.get("BENCH_PROGRESS_INTERVAL_S", "30"))
 """Seconds between progress lines when stderr is not a terminal (env BENCH_PROGRESS_INTERVAL_S)."""
 
@@ -50,8 +52,6 @@ def progress_bar(iterable: Iterable[Any] | None = None, *, stream: TextIO | None
     Off a terminal the bar is redrawn at most every :data:`PROGRESS_INTERVAL_S` seconds, with a
     fixed width and ``leave=True`` (the last line says how far it got).
     """
-    from tqdm import tqdm
-
     stream = stream if stream is not None else sys.stderr
     if is_terminal(stream):
         return tqdm(iterable, file=stream, **kwargs)

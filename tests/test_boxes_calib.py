@@ -3,15 +3,21 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bench.geometry.boxes import bev_corners, box_corners, limit_period, points_in_boxes, rotate_z, flip_y
-from bench.geometry.calib import (Calib, CalibError, boxes_camera_to_lidar, boxes_lidar_to_camera,
-                                  boxes_to_image, observation_angle, read_calib)
+from bench.geometry.boxes import bev_corners, box_corners, flip_y, limit_period, points_in_boxes, rotate_z
+from bench.geometry.calib import (
+    Calib,
+    CalibError,
+    boxes_camera_to_lidar,
+    boxes_lidar_to_camera,
+    boxes_to_image,
+    observation_angle,
+    read_calib,
+)
 
 
 def _rot(rx: float, ry: float, rz: float) -> torch.Tensor:

@@ -11,8 +11,15 @@ import torch
 from bench.data import kitti
 from bench.data.dataset import KittiDataset
 from bench.data.gt_database import GTSampler
-from bench.data.road_plane import (PlaneFormatError, format_plane_text, parse_plane_text, plane_height_lidar,
-                                   put_boxes_on_plane, read_plane, write_plane)
+from bench.data.road_plane import (
+    PlaneFormatError,
+    format_plane_text,
+    parse_plane_text,
+    plane_height_lidar,
+    put_boxes_on_plane,
+    read_plane,
+    write_plane,
+)
 from bench.data.types import CLASS_NAMES
 from bench.geometry.boxes import points_in_boxes
 from bench.synth.camera import kitti_calib

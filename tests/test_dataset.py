@@ -10,10 +10,11 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from kitti_toy import toy_frame, write_toy_root
 from torch.utils.data import DataLoader
 
 from bench.data import kitti
-from bench.data.augment import GlobalAugment, rotate_scene, scale_scene, flip_scene_y
+from bench.data.augment import GlobalAugment, flip_scene_y, rotate_scene, scale_scene
 from bench.data.dataset import KittiDataset, collate, dataset_from_config
 from bench.data.default import DatasetNotFoundError, ensure_dataset
 from bench.data.gt_database import GTSampler, build_gt_database, database_dir
@@ -21,7 +22,6 @@ from bench.data.types import CLASS_NAMES
 from bench.geometry.boxes import points_in_boxes
 from bench.geometry.calib import boxes_to_image
 from bench.geometry.iou import bev_iou, image_iou
-from kitti_toy import toy_frame, write_toy_root
 
 REPO = Path(__file__).resolve().parents[1]
 RANGE = (0, -39.68, -3, 69.12, 39.68, 1)

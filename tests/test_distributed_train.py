@@ -21,8 +21,9 @@ from pathlib import Path
 import pytest
 import torch
 import torch.multiprocessing as mp
-from models.build import build_detector
 from hydra import compose, initialize_config_dir
+
+from models.build import build_detector
 
 REPO = Path(__file__).resolve().parents[1]
 OVERRIDES = ["train=smoke", "dataset=synth_tiny", "model=pointpillars_cpu", "dist.sync_bn=true",
@@ -64,8 +65,8 @@ def _train(cfg, ckpt_dir: Path, ctx=None) -> dict[str, torch.Tensor]:
 def _train64(cfg, ckpt_dir: Path, ctx=None) -> dict[str, torch.Tensor]:
     from bench import distributed as D
     from bench.loop import engine, seeding
-    from bench.loop.signals import StopRequest
     from bench.loop.run import fit
+    from bench.loop.signals import StopRequest
 
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
@@ -112,7 +113,6 @@ def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _param_names(cfg) -> list[str]:
     """Parameter names in the order of the optimizer's state (engine.build_optimizer's groups)."""
-    from bench.loop import engine
 
     named = [(n, p) for n, p in build_detector(cfg.model).named_parameters() if p.requires_grad]
     return [n for n, p in named if p.ndim > 1] + [n for n, p in named if p.ndim <= 1]
@@ -174,7 +174,7 @@ def test_two_gloo_processes_train_the_same_weights_as_one(runs, data_dir: Path) 
 
 def test_training_changed_the_weights(data_dir: Path, tmp_path: Path) -> None:
     """Guard for the equivalence test: a trained model differs from a fresh one (else 'equal' is empty)."""
-    from bench.loop import engine, seeding
+    from bench.loop import seeding
 
     cfg = _cfg(data_dir)
     seeding.seed_everything(int(cfg.seed))

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from fixtures.fixture_runs import write_fixture_runs
 
 from bench.loop import leaderboard as lb
-from fixtures.fixture_runs import write_fixture_runs
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -89,9 +89,10 @@ def test_cli_names_missing_results_dir(tmp_path: Path) -> None:
 def test_runs_recorded_before_a_neutral_key_group_with_later_ones():
     """A run whose resolved config lacks eval.bf16_stages (recorded before the key existed) and
     one that has it at fp32 are one configuration: the key is recomputed from the config."""
-    from bench.loop.leaderboard import group_runs
-    from bench.loop.config import config_group_key
     from fixtures.fixture_runs import completed
+
+    from bench.loop.config import config_group_key
+    from bench.loop.leaderboard import group_runs
 
     base = {"model": {"name": "pointpillars_cpu"}, "train": {"epochs": 3}, "eval": {"batch_size": 1}}
     old, new, bf16 = (completed("pointpillars_cpu", s, 50.0, 30.0) for s in (0, 1, 2))

@@ -121,8 +121,9 @@ def test_make_point_names_a_null_metric() -> None:
 # ----------------------------------------------------------------------------- leaderboard
 
 def test_leaderboard_shows_curves_and_marks_rows_without_a_plateau(tmp_path: Path) -> None:
-    from bench.loop import leaderboard as lb
     from fixtures.fixture_runs import write_fixture_runs
+
+    from bench.loop import leaderboard as lb
 
     results = tmp_path / "results"
     write_fixture_runs(results)

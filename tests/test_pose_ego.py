@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from bench.pose.ego import DEG, G, HOUR, ImuSpec, draw_errors, simulate_ego, simulate_imu, wrap
+from bench.pose.ego import DEG, HOUR, G, ImuSpec, draw_errors, simulate_ego, simulate_imu, wrap
 from bench.pose.paths import SpeedProfile, kinematics, make_path
 
 

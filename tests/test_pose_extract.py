@@ -7,8 +7,15 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bench.pose.extract import (ExtractConfig, LeaderTracker, check_tau, global_to_local, local_to_global,
-                                resolve_heading, validate_detections)
+from bench.pose.extract import (
+    ExtractConfig,
+    LeaderTracker,
+    check_tau,
+    global_to_local,
+    local_to_global,
+    resolve_heading,
+    validate_detections,
+)
 from models.types import Detections
 
 CLASSES = ["Car", "Pedestrian", "Cyclist"]

@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from bench.loop import checkpoint as ckpt
-from bench.loop.timing import measure_speed
 from bench.loop.checkpoint import load_weights
+from bench.loop.timing import measure_speed
 from models.build import build_detector, compose_model
 
 REPO = Path(__file__).resolve().parents[1]

@@ -6,7 +6,7 @@ import pytest
 
 from bench.synth import raycast
 from bench.synth.sampling import sample_scene
-from bench.synth.scene import GROUND, GroundPlane, Scene, SceneObject, car, wall
+from bench.synth.scene import GROUND, GroundPlane, Scene, SceneObject, car
 from bench.synth.sensors import HDL64, UGV32, get_sensor, ray_grid
 
 EXACT = dict(range_noise_std=0.0, dropout=0.0, far_dropout=0.0, intensity_noise_std=0.0)

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_overfit import GROUND_Z, RANGE, recalibrate_batchnorm
 
 from bench.data.dataset import KittiDataset
 from bench.geometry.iou import bev_iou
 from bench.synth.generate import generate
 from models.build import build_detector, compose_model
-from test_overfit import GROUND_Z, RANGE, recalibrate_batchnorm
 
 CLASSES = ["Car", "Pedestrian", "Cyclist"]
 LIFTS = (0.35, -0.35)

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Sequence
 
 import torch
-
 from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra

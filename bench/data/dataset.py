@@ -38,12 +38,15 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
+from hydra.utils import instantiate
 from torch import Tensor
 from torch.utils.data import Dataset
 
 from bench.data import kitti
 from bench.data.augment import GlobalAugment
+from bench.data.default import ensure_dataset
 from bench.data.gt_database import GTSampler
+from bench.data.painting import ensure_painted
 from bench.data.road_plane import PLANES_DIR, read_plane
 from bench.data.types import CLASS_NAMES, Batch, KittiObjects, Sample
 from bench.geometry.calib import Calib
@@ -268,11 +271,6 @@ def dataset_from_config(dataset_cfg: Any, split: str | None = None, training: bo
         training: apply ``dataset.augment`` and ``dataset.gt_sampling`` (Hydra ``_target_``
             nodes; null disables either) and ``dataset.shuffle_points`` (default true).
     """
-    from hydra.utils import instantiate
-
-    from bench.data.default import ensure_dataset
-    from bench.data.painting import ensure_painted
-
     # A ``paint`` block (configs/dataset/*painted*.yaml) reads clouds that carry semantic classes.
     root = ensure_painted(dataset_cfg) if dataset_cfg.get("paint") else ensure_dataset(dataset_cfg)
     split = split or (dataset_cfg.get("train_split", "train") if training else dataset_cfg.get("val_split", "val"))

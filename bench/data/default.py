@@ -22,7 +22,7 @@ import uuid
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
-from hydra.utils import call
+from hydra.utils import call, to_absolute_path
 from omegaconf import OmegaConf
 
 from bench.data.generated import check_generated, describe, write_record
@@ -58,8 +58,6 @@ def _get(cfg: Any, key: str, default: Any = None) -> Any:
 def resolve_root(root: str | os.PathLike) -> Path:
     """An absolute root: relative paths are taken from Hydra's original working directory (or
     the current one outside Hydra)."""
-    from hydra.utils import to_absolute_path
-
     return Path(to_absolute_path(str(root)))
 
 

@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from bench.data import kitti
+from bench.data.default import file_lock
 from bench.data.road_plane import put_boxes_on_plane
 from bench.geometry.boxes import points_in_boxes
 from bench.geometry.calib import Calib, boxes_to_image
@@ -71,8 +72,6 @@ def build_gt_database(root: str | os.PathLike, split: str = "train", velodyne_di
     Raises:
         PermissionError: naming the folder, when the dataset root is read-only (pass ``db_root``).
     """
-    from bench.data.default import file_lock
-
     root = Path(root)
     out = database_dir(root, split, velodyne_dir, db_root)
     if (out / "index.npz").is_file() and not rebuild:

@@ -30,9 +30,16 @@ import torch
 from torch import Tensor
 
 from bench.data.types import KittiObjects
-from bench.geometry.calib import Calib, CalibError, boxes_camera_to_lidar, boxes_lidar_to_camera
-from bench.geometry.calib import boxes_to_image, observation_angle, read_calib
-from bench.io_atomic import atomic_write_text
+from bench.geometry.calib import (
+    Calib,
+    CalibError,
+    boxes_camera_to_lidar,
+    boxes_lidar_to_camera,
+    boxes_to_image,
+    observation_angle,
+    read_calib,
+)
+from bench.io_atomic import atomic_write_bytes, atomic_write_text
 from models.types import Detections
 
 __all__ = [
@@ -89,8 +96,6 @@ def read_points(path: str | os.PathLike, num_features: int = POINT_FEATURES) -> 
 
 def write_points(path: str | os.PathLike, points: np.ndarray) -> None:
     """Write (N, C) points as a KITTI ``.bin`` (float32), atomically."""
-    from bench.io_atomic import atomic_write_bytes
-
     atomic_write_bytes(path, np.ascontiguousarray(points, dtype="<f4").tobytes())
 
 

@@ -24,6 +24,7 @@ import torch
 
 from bench.data import kitti
 from bench.data.dataset import KittiDataset
+from bench.data.default import _generate_atomically
 from bench.data.gt_database import GTSampler
 from bench.data.road_plane import plane_height_lidar
 from bench.data.types import CLASS_NAMES
@@ -114,8 +115,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, required=True, help="JSON path; the Markdown goes beside it (.md)")
     args = ap.parse_args(argv)
     if args.generate and not args.root.exists():
-        from bench.data.default import _generate_atomically
-
         _generate_atomically(args.root, {"num_frames": args.generate, "sensor": "hdl64_10hz", "seed": 0,
                                          "progress": False})
     result = measure(args.root)

@@ -6,17 +6,18 @@ Submodules import lazily so ``import bench.eval`` stays cheap.
 """
 from __future__ import annotations
 
+from bench.eval import recall
+from bench.eval.kitti_ap import evaluate
+from bench.eval.label_files import evaluate_dirs
+
 __all__ = ["evaluate", "evaluate_dirs", "roi_recall", "write_recall"]
 
 
 def __getattr__(name: str):
     if name == "evaluate":
-        from bench.eval.kitti_ap import evaluate
         return evaluate
     if name == "evaluate_dirs":
-        from bench.eval.label_files import evaluate_dirs
         return evaluate_dirs
     if name in ("roi_recall", "write_recall"):
-        from bench.eval import recall
         return getattr(recall, name)
     raise AttributeError(f"module 'bench.eval' has no attribute {name!r}")

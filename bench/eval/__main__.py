@@ -14,12 +14,12 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from bench.configs import CONFIG_DIR
-
 from bench.api import evaluate_checkpoint
+from bench.configs import CONFIG_DIR
 from bench.eval.kitti_ap import format_intervals, format_table
 from bench.eval.label_files import evaluate_dirs
 from bench.io_atomic import atomic_write_json
+
 
 def _abs(p) -> Path | None:
     return None if p is None else Path(hydra.utils.to_absolute_path(str(p)))

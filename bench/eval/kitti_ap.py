@@ -46,6 +46,7 @@ from typing import Sequence
 
 import numpy as np
 
+from bench.data.kitti import select
 from bench.data.types import CLASS_NAMES, KittiObjects
 from bench.eval.bootstrap import CONFIDENCE, percentile_interval, resample_weights
 from bench.eval.curves import average_precision, curves
@@ -192,8 +193,6 @@ def _fill(result: dict, intervals: dict, prep: _Prepared, classes, overlaps: dic
 def _checked_predictions(pred: Sequence[KittiObjects]) -> tuple[list[KittiObjects], dict]:
     """Validate predictions (finite, non-negative sizes, a score) and drop unknown class names,
     warning once with their counts."""
-    from bench.data.kitti import select
-
     out, dropped = [], {}
     for i, p in enumerate(pred):
         if len(p) == 0:

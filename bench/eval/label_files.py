@@ -18,6 +18,7 @@ import numpy as np
 
 from bench.data.kitti import KittiFormatError, empty_objects, parse_label_text, read_label
 from bench.data.types import KittiObjects
+from bench.eval.kitti_ap import evaluate
 
 
 def frame_ids(gt_dir: str | os.PathLike, split_file: str | os.PathLike | None = None) -> list[str]:
@@ -78,7 +79,5 @@ def load_dirs(gt_dir, pred_dir, split_file=None) -> tuple[list[str], list[KittiO
 
 def evaluate_dirs(gt_dir, pred_dir, split_file=None, **kwargs) -> dict:
     """:func:`bench.eval.kitti_ap.evaluate` over KITTI label folders (``kwargs`` pass through)."""
-    from bench.eval.kitti_ap import evaluate
-
     _, gts, preds = load_dirs(gt_dir, pred_dir, split_file)
     return evaluate(gts, preds, **kwargs)

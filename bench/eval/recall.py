@@ -16,6 +16,8 @@ import os
 from pathlib import Path
 from typing import Sequence
 
+import matplotlib
+import matplotlib.pyplot as plt
 import pandas as pd
 import torch
 from torch import Tensor
@@ -75,10 +77,7 @@ def roi_recall(gt_boxes: Sequence[Tensor], candidates: Sequence[Detections],
 def write_recall(df: pd.DataFrame, out_dir: str | os.PathLike) -> tuple[Path, Path]:
     """Write ``recall.csv`` and ``recall.png`` (recall vs K, one line per stage / metric / IoU)
     into ``out_dir`` atomically. Returns both paths."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bench.geometry.boxes import limit_period
+from bench.geometry.boxes import box_corners, limit_period
 
 REQUIRED_KEYS = ("P2", "R0_rect", "Tr_velo_to_cam")
 
@@ -138,8 +138,6 @@ def observation_angle(location: Tensor, rotation_y: Tensor) -> Tensor:
 def boxes_to_image(boxes: Tensor, calib: Calib, image_size: tuple[int, int] | None = (1242, 375)) -> Tensor:
     """2D image boxes (M, 4) as (left, top, right, bottom) pixels: the hull of the projected
     corners of LiDAR boxes (M, 7), clipped to ``image_size = (width, height)`` when given."""
-    from bench.geometry.boxes import box_corners
-
     if boxes.numel() == 0:
         return boxes.new_zeros((0, 4))
     corners = box_corners(boxes).reshape(-1, 3)

@@ -15,9 +15,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from bench.geometry.iou import bev_iou
+
 
 def _bev_iou(a: Tensor, b: Tensor) -> Tensor:
-    from bench.geometry.iou import bev_iou  # the exact rotated IoU the evaluation uses too
     return bev_iou(a, b)
 
 

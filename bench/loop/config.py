@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
+from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from omegaconf import DictConfig, ListConfig
 
 from bench.configs import IDENTITY_KEYS, RUN_NAME_EXCLUDED, register_resolvers
+from bench.loop.schema import type_problem
 
 __all__ = ["IDENTITY_KEYS", "RUN_NAME_EXCLUDED", "register_resolvers", "config_group_key", "group_label",
            "check_overrides", "explain_unknown_key"]
@@ -87,10 +91,6 @@ def check_overrides(config_dir: str, config_name: str, argv: Sequence[str]) -> s
 
     Group choices (``model=...``) are left to Hydra, whose message lists the options.
     """
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     args = [a for a in argv if "=" in a and not a.startswith("-")]
     try:
         parsed = OverridesParser.create().parse_overrides(args)
@@ -108,7 +108,6 @@ def check_overrides(config_dir: str, config_name: str, argv: Sequence[str]) -> s
         return None
     finally:
         GlobalHydra.instance().clear()
-    from bench.loop.schema import type_problem
 
     for o in plain:
         msg = explain_unknown_key(cfg, o.key_or_group)
@@ -139,6 +138,4 @@ def _first(o: Any) -> str:
 
 
 def _is_group(config_dir: str, key: str) -> bool:
-    from pathlib import Path
-
     return (Path(config_dir) / key).is_dir()

@@ -31,6 +31,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import matplotlib
+import matplotlib.pyplot as plt
+
 from bench.io_atomic import atomic_path, atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -307,10 +310,8 @@ def plot(path: Path, points: Sequence[Mapping[str, Any]], key: MetricKey, title:
     point starred. None when there are no points."""
     if not points:
         return None
-    import matplotlib
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
 
     _, classes, _ = _columns(points)
     axes_x = (("epoch", 1.0, "epoch"), ("train_wall_s", 1 / 60, "training wall time (min)"),

@@ -21,6 +21,8 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from bench.data.dataset import collate, dataset_from_config
 from bench.loop import seeding
 from bench.loop.signals import StopRequest
+from bench.progress import progress_bar
+from models.types import Detections, FramePredictions
 
 log = logging.getLogger(__name__)
 
@@ -191,8 +193,6 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
     Raises:
         NonFiniteLoss: naming the iteration, before the bad step touches the weights.
     """
-    from bench.progress import progress_bar
-
     model.train()
     loss_fn = loss_fn or model.loss
     if resume_rng is not None:
@@ -275,9 +275,6 @@ def predict_dataset(model: nn.Module, loader: Iterable, device: str, progress: b
 
     Returns: per frame ``(frame_id, FramePredictions on CPU, gt boxes (M, 7) on CPU)``.
     """
-    from bench.progress import progress_bar
-    from models.types import Detections, FramePredictions
-
     model.eval()
     out: list[tuple[str, Any, Tensor]] = []
     to_cpu = lambda d: Detections(d.boxes.float().cpu(), d.scores.float().cpu(), d.labels.cpu())  # noqa: E731

@@ -18,21 +18,22 @@ import shutil
 from pathlib import Path
 from typing import Any, Sequence
 
-from omegaconf import DictConfig
-
 import numpy as np
 import pandas as pd
 import torch
+from omegaconf import DictConfig
 
 from bench import distributed as D
+from bench.data.kitti import detections_to_kitti, select, write_label
 from bench.eval import kitti_ap
+from bench.eval.kitti_ap import evaluate, pr_curves
+from bench.eval.recall import roi_recall, write_recall
 from bench.loop import checkpoint as ckpt
 from bench.loop import engine, plots
 from bench.loop.memory import PeakMemory
 from bench.loop.signals import Interrupted, StopRequest
 from bench.loop.timing import measure_speed
 from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
-from models.types import Detections
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +56,6 @@ def to_kitti_predictions(frames: Sequence[tuple[str, Any, torch.Tensor]], datase
 
     Returns: (gt list, prediction list, detections dropped as outside the camera FOV).
     """
-    from bench.data.kitti import detections_to_kitti, select
-
     index = {fid: i for i, fid in enumerate(dataset.frame_ids)}
     gts, preds, dropped = [], [], 0
     for fid, pred, _ in frames:
@@ -74,8 +73,6 @@ def to_kitti_predictions(frames: Sequence[tuple[str, Any, torch.Tensor]], datase
 def write_predictions(out_dir: Path, frame_ids: Sequence[str], preds: Sequence[Any]) -> Path:
     """KITTI label_2 files with a score column, one per frame, into ``out_dir`` (replaced whole:
     written to a temporary sibling, then renamed, so it never mixes two runs' files)."""
-    from bench.data.kitti import write_label
-
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -93,8 +90,6 @@ def recall_tables(frames: Sequence[tuple[str, Any, torch.Tensor]], ks: Sequence[
                   ious: Sequence[float]) -> pd.DataFrame:
     """RoI recall of the ground truth (boxes of the evaluated classes in range) before NMS (the
     top-K candidates) and after it (the final detections); a ``stage`` column tells them apart."""
-    from bench.eval.recall import roi_recall
-
     gt = [f[2] for f in frames]
     pre = roi_recall(gt, [f[1].candidates for f in frames], ks=list(ks), ious=tuple(ious), stage="pre_nms")
     post = roi_recall(gt, [f[1].detections for f in frames], ks=list(ks), ious=tuple(ious), stage="post_nms")
@@ -123,9 +118,6 @@ def evaluate_frames(frames: Sequence[tuple[str, Any, torch.Tensor]], dataset: An
     Returns: {"ap", "recall", "val_frames", "fov_dropped_detections", "pr_curves"} (pr_curves feed
     the plots and are not serialised).
     """
-    from bench.eval.kitti_ap import evaluate, pr_curves
-    from bench.eval.recall import write_recall
-
     if not frames:
         raise ValueError("no val frames to evaluate (is the val split empty?)")
     gts, preds, dropped = to_kitti_predictions(frames, dataset, class_names, image_size, fov_only)

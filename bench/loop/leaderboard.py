@@ -38,11 +38,12 @@ import json
 import logging
 import math
 import statistics
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+import matplotlib
+import matplotlib.pyplot as plt
 import pandas as pd
 
 from bench.io_atomic import atomic_path, atomic_write_text
@@ -480,10 +481,7 @@ def render_csv(lb: Leaderboard) -> str:
 # ----------------------------------------------------------------------------- plots
 
 def plot_recall(lb: Leaderboard, path: Path, stage: str, metric: str, iou: float) -> Path | None:
-    import matplotlib
-
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
 
     key = f"{float(iou):g}"
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
@@ -509,8 +507,6 @@ def plot_recall(lb: Leaderboard, path: Path, stage: str, metric: str, iou: float
 
 def _save_figure(fig: Any, ax: Any, path: Path) -> Path:
     """Grid, legend and layout shared by the leaderboard's plots, then an atomic PNG write."""
-    import matplotlib.pyplot as plt
-
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6)
     fig.tight_layout()
@@ -521,10 +517,7 @@ def _save_figure(fig: Any, ax: Any, path: Path) -> Path:
 
 
 def plot_ap_fps(lb: Leaderboard, path: Path, main: dict[str, str], ap_set: str) -> Path | None:
-    import matplotlib
-
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
     devices, drawn = set(), 0
@@ -549,10 +542,7 @@ def plot_ap_fps(lb: Leaderboard, path: Path, main: dict[str, str], ap_set: str) 
 def plot_curves(lb: Leaderboard, path: Path, main: dict[str, str], ap_set: str) -> Path | None:
     """The main figure against epoch and against training CPU minutes, one line per run (a row's
     seeds share a colour; dashed: that run had not reached a plateau)."""
-    import matplotlib
-
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110, sharey=True)
     drawn = 0

@@ -75,6 +75,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import subprocess
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -121,7 +122,5 @@ def write(path: Path, record: dict[str, Any]) -> None:
 
 
 def error_block(exc: BaseException) -> dict[str, str]:
-    import traceback
-
     return {"type": type(exc).__name__, "message": str(exc),
             "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))}

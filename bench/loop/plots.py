@@ -7,24 +7,22 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from bench.geometry.boxes import bev_corners
 from bench.io_atomic import atomic_path
 
 
 def _pyplot():
-    import matplotlib
-
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
 
     return plt
 
 
 def _draw_boxes(ax: Any, boxes: torch.Tensor, color: str, label: str, lw: float = 1.2) -> None:
-    from bench.geometry.boxes import bev_corners
-
     if boxes.numel() == 0:
         return
     corners = bev_corners(boxes.float()).numpy()                   # (K, 4, 2)

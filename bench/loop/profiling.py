@@ -31,8 +31,8 @@ from bench.loop.timing import count_parameters, measure_speed
 from bench.synth.generate import simulate_frame
 from bench.synth.semantic import detection_classes, semantic_labels
 from bench.synth.sensors import get_sensor
-from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 from models.build import build_detector
+from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 
 log = logging.getLogger("bench.profile")
 

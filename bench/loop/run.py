@@ -37,6 +37,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from bench import distributed as D
 from bench.loop import checkpoint as ckpt
+from bench.loop import curve as C
 from bench.loop import engine, metrics, seeding
 from bench.loop.config import config_group_key, group_label
 from bench.loop.curve import LearningCurve, cpu_seconds, make_point
@@ -340,8 +341,6 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
 
 def _write_curve_files(cfg: DictConfig, lc: LearningCurve, run_dir: Path) -> dict[str, str]:
     """curve.csv and curve.png of the points so far; returns their artifact entries."""
-    from bench.loop import curve as C
-
     out = {"curve_csv": str(C.write_csv(run_dir / "curve.csv", lc.points).relative_to(run_dir))}
     best = lc.best()
     try:

@@ -18,6 +18,8 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+from bench.loop.metrics import utc_now
+
 LOCK_NAME = ".run.lock"
 
 
@@ -37,8 +39,6 @@ def _holder(path: Path) -> str:
 @contextlib.contextmanager
 def hold(run_dir: str | os.PathLike) -> Iterator[Path]:
     """Hold ``run_dir``'s lock for the body; raises :class:`RunFolderInUse` when another holds it."""
-    from bench.loop.metrics import utc_now
-
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / LOCK_NAME

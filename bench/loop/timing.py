@@ -22,10 +22,12 @@ bound and ``flops_note`` says so.
 from __future__ import annotations
 
 import contextlib
+import platform
 import statistics
 import time
 from typing import Any, Callable, ContextManager, Sequence
 
+import psutil
 import torch
 from torch import Tensor, nn
 from torch.utils.flop_counter import FlopCounterMode
@@ -147,9 +149,6 @@ def device_name(device: str) -> str:
     """A human name of the device timings were taken on (GPU model, or CPU model and cores)."""
     if device.startswith("cuda") and torch.cuda.is_available():
         return torch.cuda.get_device_name(torch.device(device))
-    import platform
-
-    import psutil
 
     cpu = platform.processor() or platform.machine()
     try:

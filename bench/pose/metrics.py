@@ -43,6 +43,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
+from bench.geometry.iou import bev_iou
 from bench.pose.ego import wrap
 
 
@@ -94,8 +95,6 @@ def match_detections(boxes: torch.Tensor, scores: torch.Tensor, gt: torch.Tensor
                      iou_threshold: float = 0.5) -> np.ndarray:
     """Greedy matching by descending score: (K,) bool, True where detection k takes a truth
     (BEV IoU >= threshold, each truth once). boxes (K, 7), scores (K,), gt (M, 7), LiDAR frame."""
-    from bench.geometry.iou import bev_iou
-
     k = boxes.shape[0]
     correct = np.zeros(k, dtype=bool)
     if k == 0 or gt.shape[0] == 0:

@@ -17,12 +17,15 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from bench.data.kitti import read_label, read_points
+from bench.data.kitti import detections_to_kitti, read_label, read_points, select
+from bench.eval.kitti_ap import evaluate
+from bench.loop.evaluate import boxes_in_image
 from bench.pose import metrics as M
 from bench.pose.controller import FollowController
 from bench.pose.extract import ExtractConfig, LeaderTracker, check_tau
 from bench.pose.filter import FilterConfig
 from bench.pose.sequences import SequenceRoot
+from bench.synth.camera import IMAGE_SIZE, kitti_calib
 from models.types import Detections, FramePredictions
 
 GATING_TAUS = (0.3, 0.5, 0.7, 0.8)
@@ -76,11 +79,6 @@ def _vehicle_dets(det: Detections, label: int) -> tuple[torch.Tensor, torch.Tens
 def _ap_per_tau(gt: list, preds: list[Detections], class_names: Sequence[str], taus: Sequence[float],
                 vehicle: str) -> tuple[dict[float, dict[str, float | None]], str | None]:
     """Devkit AP (R40, moderate; BEV and 3D) of the vehicle class keeping scores >= tau."""
-    from bench.eval.kitti_ap import evaluate
-    from bench.data.kitti import detections_to_kitti, select
-    from bench.loop.evaluate import boxes_in_image  # the loop's camera-FOV rule, so APs compare
-    from bench.synth.camera import IMAGE_SIZE, kitti_calib
-
     calib = kitti_calib()
     out = {}
     for tau in taus:

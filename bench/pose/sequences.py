@@ -28,7 +28,11 @@ does (:func:`bench.synth.labels.label_objects`), the leader as ``Car``.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import shutil
+import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -40,8 +44,10 @@ from bench.pose.ego import GnssSpec, ImuSpec, simulate_ego
 from bench.pose.metrics import event_spans
 from bench.pose.paths import SpeedProfile, integrate_path, kinematics, make_path
 from bench.pose.world import LEADER_SIZE, VAN_SIZE, Actor, at_origin_box, frame_scene, path_point, static_clutter
+from bench.progress import progress_bar
 from bench.synth import scene as S
 from bench.synth.camera import IMAGE_SIZE, kitti_calib
+from bench.synth.generate import split_frames
 from bench.synth.labels import label_objects_indexed
 from bench.synth.raycast import cast
 from bench.synth.sensors import get_sensor
@@ -267,8 +273,6 @@ SEQUENCE_VERSION = 1
 
 def config_key(cfg: SequenceConfig, seed: int) -> str:
     """A short stable digest of (config, seed, version): the cache folder name of a sequence."""
-    import hashlib
-
     text = json.dumps({"cfg": _jsonable(asdict(cfg)), "seed": int(seed), "version": SEQUENCE_VERSION},
                       sort_keys=True)
     return hashlib.sha1(text.encode()).hexdigest()[:10]
@@ -277,10 +281,6 @@ def config_key(cfg: SequenceConfig, seed: int) -> str:
 def ensure_sequence(cfg: SequenceConfig, seed: int, cache_dir: str | Path, name: str | None = None) -> SequenceRoot:
     """The sequence for (cfg, seed) from ``cache_dir``, simulated once (into a temporary folder
     renamed into place, so an interrupted run never leaves half a sequence)."""
-    import os
-    import shutil
-    import uuid
-
     name = name or cfg.path
     root = Path(cache_dir) / f"{name}_n{cfg.num_frames}_s{seed}_{config_key(cfg, seed)}"
     if (root / "sequence.json").is_file():
@@ -338,9 +338,6 @@ def generate_training_set(out_dir: str | Path, num_frames: int = 300, seed: int 
     :func:`bench.synth.generate`: training/{velodyne,label_2,calib}, ImageSets/{train,val,trainval}.txt,
     plus ``ugv_leader_meta.json``). Frame i depends on (seed, i) only. ``workers`` is accepted for
     the data layer's call signature; frames are simulated in this process (~30 ms each)."""
-    from bench.progress import progress_bar
-    from bench.synth.generate import split_frames
-
     root = Path(out_dir)
     for d in ("velodyne", "label_2", "calib"):
         (root / "training" / d).mkdir(parents=True, exist_ok=True)

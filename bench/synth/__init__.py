@@ -42,8 +42,21 @@ from bench.synth.generate import Frame, generate, simulate_frame
 from bench.synth.labels import label_objects
 from bench.synth.raycast import Scan, cast
 from bench.synth.sampling import SceneConfig, sample_scene
-from bench.synth.scene import (GROUND, LABEL_CLASSES, GroundPlane, Scene, SceneObject, car, cyclist, hedge,
-                               pedestrian, pole, tree, truck, wall)
+from bench.synth.scene import (
+                               GROUND,
+                               LABEL_CLASSES,
+                               GroundPlane,
+                               Scene,
+                               SceneObject,
+                               car,
+                               cyclist,
+                               hedge,
+                               pedestrian,
+                               pole,
+                               tree,
+                               truck,
+                               wall,
+)
 from bench.synth.sensors import HDL64, SENSORS, UGV32, SensorPreset, get_sensor, ray_grid
 
 __all__ = [

@@ -12,12 +12,11 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from bench.configs import CONFIG_DIR
+from bench.synth.generate import generate
 
 
 @hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="synth")
 def main(cfg: DictConfig) -> None:
-    from bench.synth.generate import generate
-
     if cfg.out_dir is None:
         raise ValueError("synth: set out_dir=DIR (the KITTI root to write)")
     out = Path(hydra.utils.to_absolute_path(str(cfg.out_dir)))

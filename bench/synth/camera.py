@@ -7,6 +7,7 @@ the camera ~0.27 m behind and ~0.08 m below the LiDAR. Images are 1242 x 375 px.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 
@@ -40,8 +41,6 @@ def render_image(points: np.ndarray, calib: Calib, image_size: tuple[int, int] =
     Args:
         points: (N, 4) LiDAR-frame x, y, z, reflectance.
     """
-    import cv2
-
     w, h = image_size
     img = np.zeros((h, w, 3), dtype=np.uint8)
     if len(points) == 0:

@@ -15,9 +15,12 @@ import csv
 import io
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from bench.data.kitti import kitti_to_lidar, read_calib, read_label, read_points
 from bench.geometry.boxes import points_in_boxes
 from bench.io_atomic import atomic_path, atomic_write_text
 from bench.synth.camera import kitti_calib
@@ -64,8 +67,6 @@ def car_density(source: str, frames: int, seed: int = 0) -> list[dict]:
 
 def kitti_density(root: Path) -> list[dict]:
     """The same rows for the labelled cars of a real KITTI root's ``val`` frames (velodyne_reduced)."""
-    from bench.data.kitti import kitti_to_lidar, read_calib, read_label, read_points
-
     rows = []
     split = root / "ImageSets" / "val.txt"
     if not split.is_file():
@@ -88,10 +89,7 @@ def kitti_density(root: Path) -> list[dict]:
 
 def plot(rows: list[dict], out: Path, title: str) -> None:
     """Scatter + binned median (log y) per source, written atomically to ``out``."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.5, 4.5), dpi=120)
     colours = {"hdl64": "tab:blue", "hdl64_10hz": "tab:green", "ugv32": "tab:orange"}

@@ -26,12 +26,15 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import cv2
 import numpy as np
+import torch
 
 from bench.data.kitti import write_label, write_points
 from bench.data.road_plane import PLANES_DIR, lidar_plane_to_rect, plane_from_ground, write_plane
 from bench.data.types import KittiObjects
 from bench.io_atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+from bench.progress import progress_bar
 from bench.synth.camera import IMAGE_SIZE, kitti_calib, render_image
 from bench.synth.labels import MIN_HEIGHT_PX, MIN_POINTS, label_objects
 from bench.synth.raycast import Scan, cast
@@ -89,8 +92,6 @@ def _write_frame(job: _Job, index: int) -> tuple[int, int, dict[str, int]]:
     atomic_write_text(root / "calib" / f"{name}.txt", kitti_calib().to_text())
     write_plane(root / PLANES_DIR / f"{name}.txt", road_plane(frame.scene.ground))
     if job.write_images:
-        import cv2
-
         ok, png = cv2.imencode(".png", render_image(frame.scan.points, kitti_calib()))
         if not ok:
             raise RuntimeError(f"OpenCV could not encode image {name}.png")
@@ -105,7 +106,6 @@ _JOB: _Job | None = None
 def _init_worker(job: _Job) -> None:
     global _JOB
     _JOB = job
-    import torch
 
     torch.set_num_threads(1)                      # one frame per core; calib maths is tiny
 
@@ -146,8 +146,6 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
     Returns:
         summary dict (also stored in ``synth_meta.json``): frames, points and label counts.
     """
-    from bench.progress import progress_bar
-
     if num_frames < 0:
         raise ValueError(f"num_frames must be >= 0, got {num_frames}")
     preset = sensor if isinstance(sensor, SensorPreset) else get_sensor(sensor)

@@ -25,8 +25,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.data.semantic_kitti import (DETECTION_CLASSES, SEMANTIC_KITTI_NAMES, detection_classes,
-                                      read_semantic_labels, write_semantic_labels)
+from bench.data.semantic_kitti import (
+    DETECTION_CLASSES,
+    SEMANTIC_KITTI_NAMES,
+    detection_classes,
+    read_semantic_labels,
+    write_semantic_labels,
+)
 from bench.synth.scene import GROUND, LABEL_CLASSES, Scene
 
 __all__ = ["SEMANTIC_KITTI_IDS", "SEMANTIC_KITTI_NAMES", "DETECTION_CLASSES", "semantic_labels",

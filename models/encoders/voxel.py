@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from typing import Sequence
 
-import torch
 from torch import Tensor, nn
 
 from models.encoders.spconv_shim import apply_spconv_cpu_shim

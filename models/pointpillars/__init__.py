@@ -5,8 +5,13 @@
 published weights can be evaluated and profiled here; ``openpcdet_head_maps`` returns the raw
 head maps in OpenPCDet's layout for comparison with OpenPCDet itself.
 """
-from models.pointpillars.openpcdet import (OPENPCDET_IGNORED_KEYS, CheckpointMismatchError, load_openpcdet,
-                                           map_openpcdet_state_dict, openpcdet_head_maps)
+from models.pointpillars.openpcdet import (
+                                           OPENPCDET_IGNORED_KEYS,
+                                           CheckpointMismatchError,
+                                           load_openpcdet,
+                                           map_openpcdet_state_dict,
+                                           openpcdet_head_maps,
+)
 
 __all__ = ["OPENPCDET_IGNORED_KEYS", "CheckpointMismatchError", "load_openpcdet", "map_openpcdet_state_dict",
            "openpcdet_head_maps"]

@@ -23,6 +23,7 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
+from models.build import build_detector, compose_model
 from models.detector import Detector
 
 PREFIX_MAP = (
@@ -89,8 +90,6 @@ def load_openpcdet(path_or_state_dict: str | os.PathLike | Mapping[str, Any], we
     Raises:
         CheckpointMismatchError: listing unexpected, missing and mis-shaped keys.
     """
-    from models.build import build_detector, compose_model
-
     state = _read_state(path_or_state_dict, weights_only)
     model = build_detector(compose_model("pointpillars", overrides))
     mapped, unknown = map_openpcdet_state_dict(state)
