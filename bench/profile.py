@@ -1,4 +1,5 @@
-"""``python -m bench.profile model=NAME [checkpoint=PATH] [points=FILE.bin] [device=cpu|cuda] [precision=fp32|bf16]``
+"""``python -m bench.profile model=NAME [checkpoint=PATH] [points=FILE.bin] [device=cpu|cuda] [precision=fp32|bf16]
+[runtime=torch|onnxruntime|openvino]``
 
 Memory and speed of a detector without training: random weights (seeded) or a checkpoint,
 synthetic frames (simulated with :mod:`bench.synth`, hdl64) or real ``.bin`` clouds. Writes
@@ -11,7 +12,9 @@ synthetic frames (simulated with :mod:`bench.synth`, hdl64) or real ``.bin`` clo
 with the same ``memory`` and ``speed`` blocks as a training run's metrics.json
 (:mod:`bench.loop.metrics`; protocol in :mod:`bench.loop.timing`). ``precision=bf16`` and
 ``fast_path`` use :class:`models.inference.InferenceDetector` (BN folding, channels-last,
-bf16 autocast).
+bf16 autocast). ``runtime=onnxruntime|openvino`` exports the network to ONNX in the run folder
+(or reads ``onnx=PATH``, a ``python -m bench.export`` output) and times it in that runtime
+(:mod:`bench.deploy.runtimes`; the speed block gains ``runtime``, ``runtime_version``).
 """
 from __future__ import annotations
 
@@ -87,8 +90,15 @@ def load_weights(model: torch.nn.Module, checkpoint: str) -> str:
 def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     """Build, optionally load, time and measure the detector; returns the profile record."""
     device = engine.resolve_device(cfg.device)
-    if cfg.precision not in ("fp32", "bf16"):
+    runtime = str(cfg.get("runtime", "torch"))
+    if runtime == "torch" and cfg.precision not in ("fp32", "bf16"):
         raise ValueError(f"precision={cfg.precision!r}: valid choices are fp32, bf16")
+    if runtime != "torch":
+        from bench.deploy.runtimes import check_choice
+
+        check_choice(runtime, str(cfg.precision))
+        if device != "cpu":
+            raise ValueError(f"runtime={runtime} runs on the CPU here; use device=cpu (got device={device})")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     seeding.seed_everything(int(cfg.seed))
@@ -100,14 +110,22 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     clouds, source = load_clouds(points, cfg.synthetic, list(cfg.model.point_cloud_range))
     clouds = [c.to(device) for c in clouds]
     runner: torch.nn.Module = model
-    if cfg.fast_path or cfg.precision != "fp32":
+    if runtime != "torch":
+        from bench.deploy.profile import runtime_runner
+
+        runner = runtime_runner(cfg, model, clouds[0], out_dir)
+    elif cfg.fast_path or cfg.precision != "fp32":
         from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 
         runner = InferenceDetector(model, precision=cfg.precision,
                                    bf16_stages=tuple(cfg.get("bf16_stages", DEFAULT_BF16_STAGES)))
     with PeakMemory(device) as mem:
         speed = measure_speed(runner, clouds, device, warmup=int(cfg.warmup), iterations=int(cfg.iterations),
-                              precision=str(cfg.precision), params=params)
+                              precision=str(cfg.precision), params=params,
+                              flops_model=model if runtime != "torch" else None)
+    from bench.deploy.profile import runtime_block
+
+    speed.update(runtime_block(runtime, runner))
     record = {"schema_version": metrics.SCHEMA_VERSION, "model": cfg.model.name, "device": device,
               "precision": cfg.precision, "checkpoint": source_ckpt,
               "frames": {"source": source, "count": len(clouds), "points_per_frame": [int(c.shape[0]) for c in clouds]},

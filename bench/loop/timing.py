@@ -94,11 +94,14 @@ def _stage_times(detector: nn.Module, points: Tensor, device: str) -> dict[str, 
 
 def measure_speed(detector: nn.Module, clouds: Sequence[Tensor], device: str, warmup: int = 5,
                   iterations: int = 20, autocast: Callable[[], ContextManager] | None = None,
-                  precision: str = "fp32", params: int | None = None) -> dict[str, Any]:
+                  precision: str = "fp32", params: int | None = None,
+                  flops_model: nn.Module | None = None) -> dict[str, Any]:
     """Batch-1 latency of ``detector`` on ``clouds`` (each (N_i, 4), already on ``device``).
 
     Returns the ``speed`` block of metrics.json / profile.json (see the module docstring).
     ``params`` overrides the parameter count (pass the trained model's: BN folding removes some).
+    ``flops_model``: the torch module whose FLOPs are counted when ``detector`` runs outside torch
+    (an ONNX runtime, :mod:`bench.deploy.runtimes`), which the FLOP counter cannot see into.
     """
     if not clouds:
         raise ValueError("measure_speed needs at least one point cloud")
@@ -139,7 +142,7 @@ def measure_speed(detector: nn.Module, clouds: Sequence[Tensor], device: str, wa
         "fps": 1000.0 / median,
         "stages_ms": {k: statistics.median(v) for k, v in stages.items()},
         "params": params if params is not None else count_parameters(detector),
-        **count_flops(detector, frame(0), autocast),
+        **count_flops(flops_model if flops_model is not None else detector, frame(0), autocast),
     }
 
 

@@ -1,0 +1,46 @@
+"""The profile's side of the deployment runtimes: building the runner and describing it.
+
+Kept apart from :mod:`bench.profile` so that the torch-only path imports nothing of ONNX.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from torch import nn
+
+from bench.deploy.runtimes import RuntimeDetector, build_runner, openvino_device_name, runtime_version
+
+
+def runtime_runner(cfg: DictConfig, model: nn.Module, example: torch.Tensor, out_dir: Path) -> nn.Module:
+    """A :class:`RuntimeDetector` of ``model`` for ``cfg.runtime``: the graphs of ``cfg.onnx``
+    (a ``python -m bench.export`` output) or, when null, an export made now into
+    ``<out_dir>/onnx/`` traced on ``example`` (N, 4)."""
+    from hydra.utils import to_absolute_path
+
+    onnx = cfg.get("onnx")
+    if onnx:
+        path = Path(to_absolute_path(str(onnx)))
+        if not path.is_file():
+            raise FileNotFoundError(f"onnx={onnx}: {path} does not exist (python -m bench.export writes it)")
+    else:
+        from bench.deploy.export import export_detector
+
+        path = out_dir / "onnx" / f"{cfg.model.name}.onnx"
+        export_detector(model.eval(), example, path)
+    return build_runner(model, str(cfg.runtime), precision=str(cfg.precision), onnx_path=path,
+                        threads=int(cfg.threads) if cfg.threads else None)
+
+
+def runtime_block(runtime: str, runner: nn.Module) -> dict[str, Any]:
+    """Keys the speed block gains: the runtime, its version, what ran outside it and, for
+    OpenVINO, the device name its CPU plugin reports."""
+    block: dict[str, Any] = {"runtime": runtime, "runtime_version": runtime_version(runtime)}
+    if isinstance(runner, RuntimeDetector):
+        block["runtime_threads"] = runner.threads
+        block["outside_runtime"] = sorted(runner.manifest["torch_stages"])
+        if runtime == "openvino":
+            block["runtime_device"] = openvino_device_name()
+    return block

@@ -1,0 +1,201 @@
+"""Deployment runtimes behind one interface, for ``python -m bench.profile runtime=...``.
+
+``build_runner(detector, runtime, precision, graphs, threads)`` returns what
+:func:`bench.loop.timing.measure_speed` times, with the stage methods it reads (``voxelize``,
+``encode``, ``backbone``, ``head``; ``detector`` the torch model for decode / post-processing):
+
+* ``torch``: :class:`models.inference.InferenceDetector` (BN folded, channels-last, bf16 autocast);
+* ``onnxruntime``: the graphs of :func:`bench.deploy.export.export_detector` in ONNX Runtime's CPU
+  execution provider (all graph optimisations, ``threads`` intra-op threads);
+* ``openvino``: the same ONNX graphs compiled by OpenVINO's CPU plugin (latency hint, ``threads``
+  inference threads). Its default precision on a CPU with AMX / AVX512-BF16 is bf16, so fp32 is
+  asked for explicitly (``INFERENCE_PRECISION_HINT=f32``), or the fp32 row would be a bf16 one.
+
+End to end (``predict``) runs the one-graph ``network`` export; the stage methods run the stage
+graphs, so the stage breakdown adds two graph boundaries the end-to-end time does not have.
+The voxelizer and post-processing (and spconv middles) run in torch for every runtime
+(:data:`bench.deploy.export.NOT_EXPORTED`).
+
+Precisions: ``fp32`` everywhere; ``bf16`` in torch (autocast of ``bf16_stages``) and OpenVINO
+(``INFERENCE_PRECISION_HINT=bf16``, the whole graph); ONNX Runtime's CPU provider has no bf16
+convolution kernels and int8 needs a calibrated quantisation that this module does not make:
+those combinations raise :class:`UnsupportedPrecision` naming them.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from bench.deploy.export import VOXEL_INPUTS, head_signature, load_manifest
+from models.types import FramePredictions, Voxels
+
+RUNTIMES = ("torch", "onnxruntime", "openvino")
+PRECISIONS = {"torch": ("fp32", "bf16"), "onnxruntime": ("fp32",), "openvino": ("fp32", "bf16")}
+EXTRAS = {"onnxruntime": "onnx", "openvino": "openvino"}
+
+Graph = Callable[[dict[str, np.ndarray]], list[np.ndarray]]
+
+
+class UnsupportedPrecision(ValueError):
+    """A runtime / precision pair this harness does not run (the message says why)."""
+
+
+def check_choice(runtime: str, precision: str) -> None:
+    """Raise ``ValueError`` naming the valid choices for an unknown runtime or an unsupported precision."""
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime={runtime!r}: valid choices are {', '.join(RUNTIMES)}")
+    if precision not in PRECISIONS[runtime]:
+        why = {"onnxruntime": "ONNX Runtime's CPU provider has no bf16 conv kernels; int8 needs a calibrated "
+                              "quantisation, not made here"}.get(runtime, "int8 needs a calibrated quantisation, "
+                                                                           "not made here")
+        raise UnsupportedPrecision(f"precision={precision!r} with runtime={runtime}: supported here are "
+                                   f"{', '.join(PRECISIONS[runtime])} ({why})")
+
+
+def _import(runtime: str) -> Any:
+    try:
+        if runtime == "onnxruntime":
+            import onnxruntime
+            return onnxruntime
+        import openvino
+        return openvino
+    except ImportError as err:
+        raise ImportError(f"runtime={runtime} needs the '{runtime}' package: pip install "
+                          f"'lidar-bench[{EXTRAS[runtime]}]' ({err})") from None
+
+
+def onnxruntime_graph(path: Path, threads: int) -> Graph:
+    """An ONNX Runtime CPU session of ``path`` as ``feeds -> outputs``."""
+    ort = _import("onnxruntime")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3     # the dynamic pillar axis makes ORT warn about declared shapes
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return lambda feeds: sess.run(None, feeds)
+
+
+def openvino_graph(path: Path, threads: int, precision: str) -> Graph:
+    """An OpenVINO CPU compilation of ``path`` as ``feeds -> outputs`` (outputs share OpenVINO's
+    buffers until that graph's next call, which saves copying the 80 MB backbone map)."""
+    ov = _import("openvino")
+    compiled = ov.Core().compile_model(str(path), "CPU", {
+        "INFERENCE_PRECISION_HINT": {"fp32": "f32", "bf16": "bf16"}[precision],
+        "PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads})
+    request = compiled.create_infer_request()
+    outputs = list(compiled.outputs)
+
+    def run(feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        res = request.infer(feeds, share_inputs=True, share_outputs=True)
+        return [res[o] for o in outputs]
+    return run
+
+
+def openvino_device_name() -> str:
+    """OpenVINO's name of its CPU device."""
+    return str(_import("openvino").Core().get_property("CPU", "FULL_DEVICE_NAME"))
+
+
+class RuntimeDetector(nn.Module):
+    """A detector whose network runs in an ONNX runtime; voxelizer, spconv encoder (if any) and
+    post-processing stay in torch. Call -> raw head output (the torch head's NamedTuple)."""
+
+    def __init__(self, detector: nn.Module, runtime: str, onnx_path: str | Path, precision: str = "fp32",
+                 threads: int | None = None) -> None:
+        super().__init__()
+        check_choice(runtime, precision)
+        if runtime == "torch":
+            raise ValueError("RuntimeDetector runs exported graphs; runtime=torch is models.inference.InferenceDetector")
+        self.detector = detector.eval()
+        self.runtime, self.precision = runtime, precision
+        self.threads = int(threads or torch.get_num_threads())
+        path = Path(onnx_path)
+        self.manifest = load_manifest(path)
+        self.signature = head_signature(self.detector)
+        if list(self.signature.exported) != self.manifest["head"]["exported"]:
+            raise ValueError(f"{path}: exported head outputs {self.manifest['head']['exported']} do not match this "
+                             f"detector's {list(self.signature.exported)} (exported from another model?)")
+        self.graphs = {stage: self._load(path.parent / g["file"]) for stage, g in self.manifest["graphs"].items()}
+        self.encoder_in_graph = "encoder" in self.graphs
+        g = self.detector.encoder.grid
+        self._bev_shape = (1, self.detector.encoder.out_channels, g.height, g.width)
+
+    def _load(self, path: Path) -> Graph:
+        if self.runtime == "onnxruntime":
+            return onnxruntime_graph(path, self.threads)
+        return openvino_graph(path, self.threads, self.precision)
+
+    @staticmethod
+    def _voxel_feeds(voxels: Voxels) -> dict[str, np.ndarray]:
+        if voxels.batch_size != 1:
+            raise ValueError(f"exported graphs run batch 1; got {voxels.batch_size} clouds")
+        return dict(zip(VOXEL_INPUTS, (voxels.features.float().numpy(), voxels.num_points.numpy(),
+                                       voxels.coords.numpy())))
+
+    @torch.inference_mode()
+    def voxelize(self, points: Sequence[Tensor]) -> Voxels:
+        return self.detector.voxelizer(points)
+
+    @torch.inference_mode()
+    def encode(self, voxels: Voxels) -> Tensor:
+        """Voxels -> (1, C, ny, nx) BEV: the encoder graph, or torch (spconv) when it did not export."""
+        if not self.encoder_in_graph:
+            return self.detector.encoder(voxels).contiguous()
+        if len(voxels.coords) == 0:                     # an empty frame: nothing to scatter
+            return torch.zeros(self._bev_shape)
+        return torch.from_numpy(self.graphs["encoder"](self._voxel_feeds(voxels))[0])
+
+    @torch.inference_mode()
+    def backbone(self, bev: Tensor) -> Tensor:
+        return torch.from_numpy(self.graphs["backbone"]({"bev": bev.float().contiguous().numpy()})[0])
+
+    @torch.inference_mode()
+    def head(self, features: Tensor) -> Any:
+        outs = self.graphs["head"]({"features": features.contiguous().numpy()})
+        return self.signature.rebuild([torch.from_numpy(np.asarray(o)) for o in outs])
+
+    @torch.inference_mode()
+    def forward(self, points: Sequence[Tensor]) -> Any:
+        """End to end through the one-graph ``network`` export."""
+        voxels = self.voxelize(points)
+        if not self.encoder_in_graph:
+            feeds = {"bev": self.encode(voxels).numpy()}
+        elif len(voxels.coords) == 0:
+            feeds = None
+        else:
+            feeds = self._voxel_feeds(voxels)
+        if feeds is None:
+            return self.head(self.backbone(torch.zeros(self._bev_shape)))
+        return self.signature.rebuild([torch.from_numpy(np.asarray(o)) for o in self.graphs["network"](feeds)])
+
+    @torch.inference_mode()
+    def predict(self, points: Sequence[Tensor]) -> list[FramePredictions]:
+        det = self.detector
+        return det.postprocess(det.head.decode(self(points), det.postprocess.pre_nms_top_k))
+
+
+def build_runner(detector: nn.Module, runtime: str, precision: str = "fp32", onnx_path: str | Path | None = None,
+                 bf16_stages: Sequence[str] | None = None, threads: int | None = None) -> nn.Module:
+    """The object the profile times for ``runtime`` (see the module doc); ``onnx_path`` is an
+    export of ``detector`` (:func:`bench.deploy.export.export_detector`) for the ONNX runtimes."""
+    check_choice(runtime, precision)
+    if runtime == "torch":
+        from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
+
+        return InferenceDetector(detector, precision=precision, bf16_stages=tuple(bf16_stages or DEFAULT_BF16_STAGES))
+    if onnx_path is None:
+        raise ValueError(f"runtime={runtime} needs an ONNX export of the detector (onnx_path)")
+    return RuntimeDetector(detector, runtime, onnx_path, precision=precision, threads=threads)
+
+
+def runtime_version(runtime: str) -> str:
+    """The runtime package's version string."""
+    if runtime == "torch":
+        return torch.__version__
+    return str(_import(runtime).__version__)

@@ -1,0 +1,133 @@
+"""ONNX export (bench.deploy.export, python -m bench.export) and the runtimes of the profile
+(bench.deploy.runtimes, python -m bench.profile runtime=...)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from models.build import build_detector, compose_model
+
+REPO = Path(__file__).resolve().parents[1]
+KITTI = REPO / ".." / "shared" / "kitti_samples"
+FRAME = KITTI / "training" / "velodyne_reduced" / "000134.bin"
+OTHER = KITTI / "testing" / "velodyne_reduced" / "000002.bin"
+HAS_ORT = importlib.util.find_spec("onnxruntime") is not None
+HAS_OV = importlib.util.find_spec("openvino") is not None
+needs_ort = pytest.mark.skipif(not HAS_ORT, reason="onnxruntime not installed (pip install 'lidar-bench[onnx]')")
+
+
+def _frames() -> tuple[torch.Tensor, torch.Tensor]:
+    if not (FRAME.is_file() and OTHER.is_file()):
+        pytest.skip(f"real KITTI frames not found under {KITTI} (see ../shared/kitti_samples/README.md)")
+    from bench.data.kitti import read_points
+
+    return torch.from_numpy(read_points(FRAME)), torch.from_numpy(read_points(OTHER))
+
+
+def _model(name: str):
+    torch.manual_seed(0)
+    det = build_detector(compose_model(name)).eval()
+    with torch.no_grad():  # non-trivial BN statistics, so folding them is part of what is compared
+        for m in det.modules():
+            if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+    return det
+
+
+@needs_ort
+@pytest.mark.parametrize("name", ["pointpillars_cpu", "pillarbin_cpu", "second_lite_cpu"])
+def test_exported_graphs_equal_torch_on_the_real_frame(name: str, tmp_path: Path) -> None:
+    if name.startswith("second") and importlib.util.find_spec("spconv") is None:
+        pytest.skip("spconv not installed")
+    from bench.deploy.export import compare_with_onnxruntime, export_detector
+
+    frame, other = _frames()
+    det = _model(name)
+    # Traced on the test-split frame, checked on the val frame: a different pillar count, so
+    # the dynamic axis is exercised, not just the traced shapes.
+    m = export_detector(det, other, tmp_path / "m.onnx")
+    pillar = not name.startswith("second")
+    assert set(m["graphs"]) == ({"network", "encoder", "backbone", "head"} if pillar else {"network", "backbone", "head"})
+    assert ("encode" in m["torch_stages"]) is (not pillar) and {"voxelize", "postprocess"} <= set(m["torch_stages"])
+    assert len(det.voxelizer([frame]).coords) != len(det.voxelizer([other]).coords)
+    diffs, ref = compare_with_onnxruntime(det, tmp_path / "m.onnx", frame, return_reference=True)
+    assert set(diffs["network"]) == set(m["head"]["exported"])
+    # The model's outputs (the head maps, from the one-graph network and from the head graph)
+    # within 1e-4 absolute; the intermediate BEV maps of the stage graphs, whose values reach the
+    # hundreds here, within 1e-4 of their own scale.
+    assert max(max(diffs["network"].values()), max(diffs["head"].values())) < 1e-4, diffs
+    for stage in {"encoder", "backbone"} & set(diffs):
+        for name, d in diffs[stage].items():
+            assert d < 1e-4 * max(1.0, float(ref[stage][name].abs().max())), (stage, name, diffs)
+
+
+@needs_ort
+@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+def test_runtime_predictions_match_torch(runtime: str, tmp_path: Path) -> None:
+    if runtime == "openvino" and not HAS_OV:
+        pytest.skip("openvino not installed (pip install 'lidar-bench[openvino]')")
+    from bench.deploy.export import export_detector
+    from bench.deploy.runtimes import build_runner
+
+    frame, _ = _frames()
+    det = _model("pillarbin_cpu")
+    export_detector(det, frame, tmp_path / "m.onnx")
+    runner = build_runner(det, runtime, "fp32", onnx_path=tmp_path / "m.onnx", threads=1)
+    with torch.no_grad():
+        ref = det([frame])
+    got, staged = runner([frame]), runner.head(runner.backbone(runner.encode(runner.voxelize([frame]))))
+    for out in (got, staged):
+        for f in ref._fields:
+            assert torch.allclose(getattr(out, f), getattr(ref, f), atol=1e-4), f
+    a, b = runner.predict([frame])[0].candidates, det.predict([frame])[0].candidates
+    assert len(a.scores) == len(b.scores) > 0
+    assert torch.allclose(a.scores, b.scores, atol=1e-4)
+
+
+def test_unsupported_runtime_and_precision_name_the_choices() -> None:
+    from bench.deploy.runtimes import UnsupportedPrecision, check_choice
+
+    with pytest.raises(ValueError, match="torch, onnxruntime, openvino"):
+        check_choice("tensorrt", "fp32")
+    with pytest.raises(UnsupportedPrecision, match="supported here are fp32"):
+        check_choice("onnxruntime", "bf16")
+    with pytest.raises(UnsupportedPrecision, match="fp32, bf16"):
+        check_choice("openvino", "int8")
+
+
+def test_export_rejects_a_wrong_suffix_and_a_missing_manifest(tmp_path: Path) -> None:
+    from bench.deploy.export import export_detector, load_manifest
+
+    with pytest.raises(ValueError, match="must end in .onnx"):
+        export_detector(_model("pointpillars_cpu"), torch.zeros(1, 4), tmp_path / "m.pt")
+    with pytest.raises(FileNotFoundError, match="no export manifest"):
+        load_manifest(tmp_path / "none.onnx")
+
+
+@needs_ort
+def test_profile_cli_times_onnxruntime_on_the_real_frame(tmp_path: Path) -> None:
+    _frames()
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "bench.profile", "model=pointpillars_cpu", f"points={FRAME}",
+                           "device=cpu", "warmup=1", "iterations=2", "runtime=onnxruntime", "threads=1",
+                           f"results_dir={tmp_path / 'results'}"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run = tmp_path / "results" / "profile" / "profile_pointpillars_cpu_cpu_fp32__runtime=onnxruntime"
+    s = json.loads((run / "profile.json").read_text())["speed"]
+    assert s["runtime"] == "onnxruntime" and s["runtime_threads"] == 1 and "voxelize" in s["outside_runtime"]
+    assert set(s["stages_ms"]) == {"voxelize", "encode", "backbone", "head", "postprocess"}
+    assert s["flops_per_frame"] > 1e9 and s["latency_ms"]["median"] > 0
+    assert (run / "onnx" / "pointpillars_cpu.onnx").is_file()
+    bad = subprocess.run([sys.executable, "-m", "bench.profile", "runtime=onnxruntime", "precision=bf16",
+                          f"points={FRAME}", f"results_dir={tmp_path / 'r2'}"], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "supported here are fp32" in bad.stderr
