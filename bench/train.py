@@ -58,7 +58,7 @@ register_resolvers()
 
 # Files and folders a fresh (non-resumed) run clears from a previous run of the same name.
 _RUN_ARTIFACTS = ("metrics.json", "checkpoints", "predictions", "bev", "recall.csv", "recall.png",
-                  "pr_3d.png", "pr_bev.png")
+                  "pr_3d.png", "pr_bev.png", "tensorboard")
 
 
 def _clear_previous(run_dir: Path) -> None:
@@ -87,7 +87,8 @@ def per_rank_batch(batch_size: int, ctx: D.DistContext) -> int:
 
 
 def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckpt_dir: Path,
-          config_key: str, stop: StopRequest, ctx: D.DistContext | None = None) -> dict[str, Any]:
+          config_key: str, stop: StopRequest, ctx: D.DistContext | None = None,
+          on_step: Any = None) -> dict[str, Any]:
     """The training phase: epochs of :func:`engine.train_one_epoch` with a checkpoint after each.
 
     Resumes from ``ckpt_dir`` when ``cfg.resume`` and a checkpoint exist. Returns the ``train``
@@ -164,7 +165,7 @@ def train(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, c
             model, loader, optimizer, scheduler, device=device, epoch=epoch, num_batches=per_epoch, step=step,
             start_batch=start_batch, resume_rng=resume_rng if start_batch else None, grad_clip=t.grad_clip,
             amp=use_amp, amp_dtype=amp_dtype, scaler=scaler, stop=stop, progress=t.progress and ctx.is_main,
-            sums=resume_sums if start_batch else None, loss_fn=loss_fn,
+            sums=resume_sums if start_batch else None, loss_fn=loss_fn, on_step=on_step,
             desc=f"epoch {epoch + 1}/{t.epochs}")
         step = res.step
         if ctx.distributed:  # the global batch's loss (rank 0 alone saw half of it)
@@ -325,12 +326,20 @@ def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] 
         if ctx.distributed and cfg.dist.sync_bn:
             model = D.sync_batchnorm(model, device)
         model = model.to(device)
+        from bench.loop.tensorboard import open_logger
+
+        tb = open_logger((cfg.get("log") or {}).get("tensorboard", "auto"), run_dir, main, ctx.world_size)
+        if tb is not None:
+            stack.callback(tb.close)
         with PeakMemory(device) as train_mem:
-            record["train"] = train(cfg, model, train_ds, device, run_dir / "checkpoints", key, stop, ctx)
+            record["train"] = train(cfg, model, train_ds, device, run_dir / "checkpoints", key, stop, ctx,
+                                    on_step=tb.on_step if tb else None)
         record["memory"] = {"train": train_mem.as_dict(), "inference": None}
         write()
         model = D.revert_sync_batchnorm(model)  # evaluation and timing use the plain layers
         ev = evaluate(cfg, model, val_ds, device, run_dir, stop, ctx)
+        if ev is not None and tb is not None:
+            tb.on_evaluation(record["train"]["iterations"], ev["ap"], ev["recall"])
         if ev is not None:
             record["memory"]["inference"] = ev.pop("inference_memory")
             record.update(ev)

@@ -24,6 +24,9 @@ dist:
   sync_bn: false        # synchronised BatchNorm (statistics over the global batch; CPU and CUDA)
   timeout_s: 300        # every collective fails after this long (a dead or hung rank stops the job)
 
+log:
+  tensorboard: auto     # true | false | auto (on when tensorboard is installed): <run dir>/tensorboard/ event files
+
 eval:
   precision: fp32       # fp32 | bf16: predict (and time) the val split under bf16 autocast (models.inference)
   bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in bf16 (models.inference)
@@ -57,4 +60,4 @@ hydra:
         kv_sep: "="
         item_sep: ","
         exclude_keys: [seed, model, dataset, experiment, results_dir, data_dir, run_name, resume, device, threads,
-                       dist.timeout_s]
+                       dist.timeout_s, log.tensorboard]

@@ -65,8 +65,8 @@ def test_exported_graphs_equal_torch_on_the_real_frame(name: str, tmp_path: Path
     # hundreds here, within 1e-4 of their own scale.
     assert max(max(diffs["network"].values()), max(diffs["head"].values())) < 1e-4, diffs
     for stage in {"encoder", "backbone"} & set(diffs):
-        for name, d in diffs[stage].items():
-            assert d < 1e-4 * max(1.0, float(ref[stage][name].abs().max())), (stage, name, diffs)
+        for out_name, d in diffs[stage].items():
+            assert d < 1e-4 * max(1.0, float(ref[stage][out_name].abs().max())), (stage, out_name, diffs)
 
 
 @needs_ort

@@ -11,7 +11,12 @@ import torch
 from omegaconf import DictConfig
 from torch import nn
 
-from bench.deploy.runtimes import RuntimeDetector, build_runner, openvino_device_name, runtime_version
+from bench.deploy.runtimes import (
+    RuntimeDetector,
+    build_runner,
+    openvino_device_name,
+    runtime_version,
+)
 
 
 def runtime_runner(cfg: DictConfig, model: nn.Module, example: torch.Tensor, out_dir: Path) -> nn.Module:

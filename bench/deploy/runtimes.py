@@ -23,8 +23,9 @@ those combinations raise :class:`UnsupportedPrecision` naming them.
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch

@@ -47,6 +47,7 @@ def config_group_key(config: dict[str, Any]) -> str:
     dataset = dict(pruned.get("dataset") or {})
     dataset.pop("root", None)  # where the data lives is not what it is (name + generate say that)
     pruned["dataset"] = dataset
+    pruned.pop("log", None)  # where a run logs to (TensorBoard) changes none of its results
     # Distributed settings: the collective timeout changes no result; sync_bn does, but only when
     # on, so runs with the defaults keep the key they had before the ``dist`` block existed.
     d = dict(pruned.pop("dist", None) or {})

@@ -185,7 +185,8 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
                     grad_clip: float | None = 10.0, amp: bool = False, amp_dtype: torch.dtype = torch.float16,
                     scaler: torch.amp.GradScaler | None = None, stop: StopRequest | None = None,
                     sums: dict[str, float] | None = None, progress: bool = True, desc: str = "train",
-                    loss_fn: Callable[..., dict[str, Tensor]] | None = None) -> EpochResult:
+                    loss_fn: Callable[..., dict[str, Tensor]] | None = None,
+                    on_step: Callable[..., None] | None = None) -> EpochResult:
     """Batches ``start_batch .. num_batches - 1`` of epoch ``epoch`` (0-based).
 
     Args:
@@ -198,6 +199,8 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
         stop: polled after each step; when set the epoch ends early with ``stopped=True``.
         loss_fn: ``(points, boxes, labels) -> loss dict``; default ``model.loss``. Under DDP the
             wrapped loss (:func:`bench.distributed.wrap_ddp`), which averages gradients over ranks.
+        on_step: called after each step as ``on_step(step, losses, lr, grad_norm, frames, seconds)``
+            (e.g. :meth:`bench.loop.tensorboard.TensorBoardLogger.on_step`).
     Raises:
         NonFiniteLoss: naming the iteration, before the bad step touches the weights.
     """
@@ -209,6 +212,7 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
         seeding.set_rng_state(resume_rng)
     sums = dict(sums or {})
     done, frames, t0 = start_batch, 0, time.perf_counter()
+    t_step = t0
     bar = tqdm(total=num_batches, initial=start_batch, desc=desc, disable=not progress, unit="it",
                dynamic_ncols=True, leave=False)
     stopped = False
@@ -238,14 +242,20 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
                 raise NonFiniteLoss(f"loss is {value} at iteration {step + 1} (epoch {epoch + 1}, "
                                     f"batch {done + 1}); loss terms {terms}")
             optimizer.zero_grad(set_to_none=True)
-            _backward_step(loss, model, optimizer, scaler, grad_clip)
+            lr = optimizer.param_groups[0]["lr"]                 # the rate this step used
+            grad_norm = _backward_step(loss, model, optimizer, scaler, grad_clip, want_norm=on_step is not None)
             if scheduler is not None:
                 scheduler.step()
             step += 1
             done += 1
             frames += len(batch)
-            for k, v in losses.items():
-                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            terms = {k: float(v.detach()) for k, v in losses.items()}
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v
+            if on_step is not None:
+                now = time.perf_counter()
+                on_step(step, terms, lr, grad_norm, len(batch), now - t_step)
+                t_step = now
             bar.set_postfix(loss=f"{value:.3f}", avg=f"{sums['loss'] / done:.3f}",
                             lr=f"{optimizer.param_groups[0]['lr']:.2e}", refresh=False)
             bar.update(1)
@@ -261,19 +271,26 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
 
 
 def _backward_step(loss: Tensor, model: nn.Module, optimizer: torch.optim.Optimizer,
-                   scaler: torch.amp.GradScaler | None, grad_clip: float | None) -> None:
+                   scaler: torch.amp.GradScaler | None, grad_clip: float | None,
+                   want_norm: bool = False) -> float | None:
+    """Backward, clip, step; returns the gradients' total norm before clipping (None when
+    neither clipping nor ``want_norm`` asked for it)."""
     if scaler is not None:
         scaler.scale(loss).backward()
         scaler.unscale_(optimizer)
-        if grad_clip:
-            nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    else:
+        loss.backward()
+    norm = None
+    if grad_clip:
+        norm = float(nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
+    elif want_norm:
+        norm = float(nn.utils.get_total_norm([p.grad for p in model.parameters() if p.grad is not None]))
+    if scaler is not None:
         scaler.step(optimizer)
         scaler.update()
-        return
-    loss.backward()
-    if grad_clip:
-        nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
-    optimizer.step()
+    else:
+        optimizer.step()
+    return norm
 
 
 # ----------------------------------------------------------------------------- inference
