@@ -14,7 +14,8 @@ Tables (Markdown ``leaderboard.md``, LaTeX ``leaderboard.tex``, one CSV per tabl
 * ``ap_<metric>``: 3D and BEV AP (``ap_set`` R40 by default) per class: easy, moderate, hard and
   their mean;
 * ``efficiency``: parameters, FLOPs a frame, batch-1 latency (median, p90) and FPS, peak CPU RSS
-  in inference and training, peak CUDA memory - each with the device it was measured on;
+  in inference and training, peak CUDA memory - each with the device it was measured on; and
+  one ``<runtime>_ms`` column per deployment runtime from the profiles (bench.deploy.leaderboard);
 * ``recall``: RoI recall vs number of candidates K (pre-NMS by default, 3D IoU 0.7);
 * ``ablation_<experiment>``: runs launched with ``experiment=...``, one column per swept key;
 * ``noise``: every pair of rows compared on the main figure (Car 3D moderate by default): a
@@ -372,6 +373,9 @@ def build(results_dir: Path, ap_set: str = "R40", metrics: Sequence[str] = ("3d"
                                   f"interval over val frames]", disp)
         longs.append(lng)
     disp, lng = efficiency_table(groups)
+    from bench.deploy.leaderboard import add_runtime_columns
+
+    disp = add_runtime_columns(disp, [str(g.runs[0].get("model")) for g in groups], results_dir)
     tables["efficiency"] = ("Efficiency at batch 1 (device as measured; FLOPs via FlopCounterMode)", disp)
     longs.append(lng)
     disp, lng = recall_table(groups, recall["stage"], recall["metric"], recall["iou"])

@@ -119,7 +119,7 @@ def test_profile_cli_times_onnxruntime_on_the_real_frame(tmp_path: Path) -> None
     proc = subprocess.run([sys.executable, "-m", "bench.profile", "model=pointpillars_cpu", f"points={FRAME}",
                            "device=cpu", "warmup=1", "iterations=2", "runtime=onnxruntime", "threads=1",
                            f"results_dir={tmp_path / 'results'}"],
-                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     run = tmp_path / "results" / "profile" / "profile_pointpillars_cpu_cpu_fp32__runtime=onnxruntime"
     s = json.loads((run / "profile.json").read_text())["speed"]
@@ -129,5 +129,27 @@ def test_profile_cli_times_onnxruntime_on_the_real_frame(tmp_path: Path) -> None
     assert (run / "onnx" / "pointpillars_cpu.onnx").is_file()
     bad = subprocess.run([sys.executable, "-m", "bench.profile", "runtime=onnxruntime", "precision=bf16",
                           f"points={FRAME}", f"results_dir={tmp_path / 'r2'}"], cwd=tmp_path, env=env,
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=300, check=False)
     assert bad.returncode != 0 and "supported here are fp32" in bad.stderr
+
+
+def test_leaderboard_gains_a_column_per_runtime(tmp_path: Path) -> None:
+    import pandas as pd
+
+    from bench.deploy.leaderboard import add_runtime_columns
+
+    def write(name: str, runtime: str | None, median: float, created: str, precision: str = "fp32") -> None:
+        speed = {"precision": precision, "latency_ms": {"median": median}, **({"runtime": runtime} if runtime else {})}
+        rec = {"model": "pointpillars", "created_at": created, "frames": {"source": "files: x.bin"}, "speed": speed}
+        (tmp_path / "profile" / name).mkdir(parents=True)
+        (tmp_path / "profile" / name / "profile.json").write_text(json.dumps(rec))
+
+    write("a", None, 300.0, "2026-01-01")              # a record from before the runtime key: torch
+    write("b", "openvino", 200.0, "2026-01-01")
+    write("c", "openvino", 150.0, "2026-01-02")        # the newer one wins
+    write("d", "openvino", 90.0, "2026-01-03", "bf16")  # another precision is not the fp32 column
+    table = pd.DataFrame([{"configuration": "pointpillars@kitti"}, {"configuration": "other@kitti"}])
+    out = add_runtime_columns(table, ["pointpillars", "other"], tmp_path)
+    assert list(out.columns) == ["configuration", "torch_ms", "onnxruntime_ms", "openvino_ms"]
+    assert out.iloc[0].tolist()[1:] == ["300.0 (files)", "-", "150.0 (files)"]
+    assert out.iloc[1].tolist()[1:] == ["-", "-", "-"]

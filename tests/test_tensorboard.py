@@ -31,7 +31,7 @@ class _Batch:
     def __init__(self, x: torch.Tensor, y: torch.Tensor) -> None:
         self.points, self.boxes, self.labels = x, y, None
 
-    def to(self, device: str) -> "_Batch":
+    def to(self, device: str) -> _Batch:
         return self
 
     def __len__(self) -> int:
@@ -102,7 +102,8 @@ def test_train_run_folder_holds_events_matching_metrics_json(tmp_path: Path) -> 
     results = tmp_path / "results"
     proc = subprocess.run([sys.executable, "-m", "bench.train", "train=smoke", "dataset=synth_tiny",
                            f"data_dir={tmp_path / 'data'}", f"results_dir={results}", "threads=1",
-                           "eval.bootstrap=0"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+                           "eval.bootstrap=0"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     run = results / "runs" / "pointpillars_cpu_synth_tiny_s0__eval.bootstrap=0,train=smoke"
     rec = json.loads((run / "metrics.json").read_text())
