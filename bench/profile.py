@@ -15,6 +15,8 @@ with the same ``memory`` and ``speed`` blocks as a training run's metrics.json
 bf16 autocast). ``runtime=onnxruntime|openvino`` exports the network to ONNX in the run folder
 (or reads ``onnx=PATH``, a ``python -m bench.export`` output) and times it in that runtime
 (:mod:`bench.deploy.runtimes`; the speed block gains ``runtime``, ``runtime_version``).
+The default, ``runtime=auto``, is the fastest fp32 deploy path measured on the development CPU:
+OpenVINO when it is installed and the device is the CPU, else torch's fast path.
 """
 from __future__ import annotations
 
@@ -90,7 +92,9 @@ def load_weights(model: torch.nn.Module, checkpoint: str) -> str:
 def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     """Build, optionally load, time and measure the detector; returns the profile record."""
     device = engine.resolve_device(cfg.device)
-    runtime = str(cfg.get("runtime", "torch"))
+    from bench.deploy.runtimes import resolve_runtime
+
+    runtime = resolve_runtime(str(cfg.get("runtime", "torch")), device)
     if runtime == "torch" and cfg.precision not in ("fp32", "bf16"):
         raise ValueError(f"precision={cfg.precision!r}: valid choices are fp32, bf16")
     if runtime != "torch":
@@ -113,7 +117,7 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     if runtime != "torch":
         from bench.deploy.profile import runtime_runner
 
-        runner = runtime_runner(cfg, model, clouds[0], out_dir)
+        runner = runtime_runner(cfg, runtime, model, clouds[0], out_dir)
     elif cfg.fast_path or cfg.precision != "fp32":
         from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 

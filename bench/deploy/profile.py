@@ -19,8 +19,9 @@ from bench.deploy.runtimes import (
 )
 
 
-def runtime_runner(cfg: DictConfig, model: nn.Module, example: torch.Tensor, out_dir: Path) -> nn.Module:
-    """A :class:`RuntimeDetector` of ``model`` for ``cfg.runtime``: the graphs of ``cfg.onnx``
+def runtime_runner(cfg: DictConfig, runtime: str, model: nn.Module, example: torch.Tensor,
+                   out_dir: Path) -> nn.Module:
+    """A :class:`RuntimeDetector` of ``model`` for ``runtime``: the graphs of ``cfg.onnx``
     (a ``python -m bench.export`` output) or, when null, an export made now into
     ``<out_dir>/onnx/`` traced on ``example`` (N, 4)."""
     from hydra.utils import to_absolute_path
@@ -35,8 +36,8 @@ def runtime_runner(cfg: DictConfig, model: nn.Module, example: torch.Tensor, out
 
         path = out_dir / "onnx" / f"{cfg.model.name}.onnx"
         export_detector(model.eval(), example, path)
-    return build_runner(model, str(cfg.runtime), precision=str(cfg.precision), onnx_path=path,
-                        threads=int(cfg.threads) if cfg.threads else None)
+    return build_runner(model, runtime, precision=str(cfg.precision), onnx_path=path,
+                        threads=int(cfg.threads) if cfg.threads else None, bf16_stages=list(cfg.bf16_stages))
 
 
 def runtime_block(runtime: str, runner: nn.Module) -> dict[str, Any]:

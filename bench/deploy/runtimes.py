@@ -17,7 +17,9 @@ The voxelizer and post-processing (and spconv middles) run in torch for every ru
 (:data:`bench.deploy.export.NOT_EXPORTED`).
 
 Precisions: ``fp32`` everywhere; ``bf16`` in torch (autocast of ``bf16_stages``) and OpenVINO
-(``INFERENCE_PRECISION_HINT=bf16``, the whole graph); ONNX Runtime's CPU provider has no bf16
+(``INFERENCE_PRECISION_HINT=bf16`` for the stage graphs in ``bf16_stages``, default the backbone
+as torch's, the others compiled f32: a bf16 pillar net rounds raw coordinates, see
+``models/inference.py``); ONNX Runtime's CPU provider has no bf16
 convolution kernels and int8 needs a calibrated quantisation that this module does not make:
 those combinations raise :class:`UnsupportedPrecision` naming them.
 """
@@ -108,7 +110,7 @@ class RuntimeDetector(nn.Module):
     post-processing stay in torch. Call -> raw head output (the torch head's NamedTuple)."""
 
     def __init__(self, detector: nn.Module, runtime: str, onnx_path: str | Path, precision: str = "fp32",
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, bf16_stages: Sequence[str] = ("backbone",)) -> None:
         super().__init__()
         check_choice(runtime, precision)
         if runtime == "torch":
@@ -122,15 +124,21 @@ class RuntimeDetector(nn.Module):
         if list(self.signature.exported) != self.manifest["head"]["exported"]:
             raise ValueError(f"{path}: exported head outputs {self.manifest['head']['exported']} do not match this "
                              f"detector's {list(self.signature.exported)} (exported from another model?)")
-        self.graphs = {stage: self._load(path.parent / g["file"]) for stage, g in self.manifest["graphs"].items()}
+        stages = [st for st in self.manifest["graphs"] if st != "network"]
+        self.stage_precision = {st: precision if precision == "fp32" or st in bf16_stages else "fp32" for st in stages}
+        # One precision for every stage: the one-graph network runs end to end; mixed (bf16 in
+        # some stages only, as torch's bf16_stages) chains the stage graphs.
+        self.use_network = len(set(self.stage_precision.values())) == 1
+        self.graphs = {st: self._load(path.parent / g["file"], self.stage_precision.get(st, precision))
+                       for st, g in self.manifest["graphs"].items() if st != "network" or self.use_network}
         self.encoder_in_graph = "encoder" in self.graphs
         g = self.detector.encoder.grid
         self._bev_shape = (1, self.detector.encoder.out_channels, g.height, g.width)
 
-    def _load(self, path: Path) -> Graph:
+    def _load(self, path: Path, precision: str) -> Graph:
         if self.runtime == "onnxruntime":
             return onnxruntime_graph(path, self.threads)
-        return openvino_graph(path, self.threads, self.precision)
+        return openvino_graph(path, self.threads, precision)
 
     @staticmethod
     def _voxel_feeds(voxels: Voxels) -> dict[str, np.ndarray]:
@@ -163,8 +171,11 @@ class RuntimeDetector(nn.Module):
 
     @torch.inference_mode()
     def forward(self, points: Sequence[Tensor]) -> Any:
-        """End to end through the one-graph ``network`` export."""
+        """End to end through the one-graph ``network`` export (the stage graphs when their
+        precisions differ)."""
         voxels = self.voxelize(points)
+        if not self.use_network:
+            return self.head(self.backbone(self.encode(voxels)))
         if not self.encoder_in_graph:
             feeds = {"bev": self.encode(voxels).numpy()}
         elif len(voxels.coords) == 0:
@@ -192,7 +203,18 @@ def build_runner(detector: nn.Module, runtime: str, precision: str = "fp32", onn
         return InferenceDetector(detector, precision=precision, bf16_stages=tuple(bf16_stages or DEFAULT_BF16_STAGES))
     if onnx_path is None:
         raise ValueError(f"runtime={runtime} needs an ONNX export of the detector (onnx_path)")
-    return RuntimeDetector(detector, runtime, onnx_path, precision=precision, threads=threads)
+    return RuntimeDetector(detector, runtime, onnx_path, precision=precision, threads=threads,
+                           bf16_stages=tuple(bf16_stages or ("backbone",)))
+
+
+def resolve_runtime(runtime: str, device: str) -> str:
+    """``auto`` -> the profile's default deploy path: OpenVINO on a CPU when it is installed (the
+    fastest fp32 runtime of ``results/runtimes/README.md`` on the development machine), else torch."""
+    if runtime != "auto":
+        return runtime
+    import importlib.util
+
+    return "openvino" if device == "cpu" and importlib.util.find_spec("openvino") is not None else "torch"
 
 
 def runtime_version(runtime: str) -> str:
