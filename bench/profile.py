@@ -92,21 +92,18 @@ def load_weights(model: torch.nn.Module, checkpoint: str) -> str:
 def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     """Build, optionally load, time and measure the detector; returns the profile record."""
     device = engine.resolve_device(cfg.device)
-    from bench.deploy.runtimes import resolve_runtime
-
-    runtime = resolve_runtime(str(cfg.get("runtime", "torch")), device)
-    if runtime == "torch" and cfg.precision not in ("fp32", "bf16"):
+    if cfg.precision not in ("fp32", "bf16"):
         raise ValueError(f"precision={cfg.precision!r}: valid choices are fp32, bf16")
-    if runtime != "torch":
-        from bench.deploy.runtimes import check_choice
-
-        check_choice(runtime, str(cfg.precision))
-        if device != "cpu":
-            raise ValueError(f"runtime={runtime} runs on the CPU here; use device=cpu (got device={device})")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     seeding.seed_everything(int(cfg.seed))
     model = engine.build_detector(cfg.model)
+    from bench.deploy.runtimes import check_choice, resolve_runtime
+
+    runtime = resolve_runtime(str(cfg.get("runtime", "torch")), device, model)
+    check_choice(runtime, str(cfg.precision))
+    if runtime != "torch" and device != "cpu":
+        raise ValueError(f"runtime={runtime} runs on the CPU here; use device=cpu (got device={device})")
     source_ckpt = load_weights(model, str(cfg.checkpoint)) if cfg.checkpoint else "random weights (seed %d)" % cfg.seed
     model = model.to(device).eval()
     params = count_parameters(model)

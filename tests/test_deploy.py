@@ -153,3 +153,36 @@ def test_leaderboard_gains_a_column_per_runtime(tmp_path: Path) -> None:
     assert list(out.columns) == ["configuration", "torch_ms", "onnxruntime_ms", "openvino_ms"]
     assert out.iloc[0].tolist()[1:] == ["300.0 (files)", "-", "150.0 (files)"]
     assert out.iloc[1].tolist()[1:] == ["-", "-", "-"]
+
+
+def test_auto_runtime_is_openvino_on_the_cpu_when_installed() -> None:
+    from bench.deploy.runtimes import resolve_runtime
+
+    pillar = _model("pillarbin_cpu")
+    assert resolve_runtime("auto", "cpu", pillar) == ("openvino" if HAS_OV else "torch")
+    assert resolve_runtime("auto", "cuda", pillar) == "torch" and resolve_runtime("onnxruntime", "cpu") == "onnxruntime"
+    if importlib.util.find_spec("spconv") is not None:   # spconv detectors: torch was not slower
+        assert resolve_runtime("auto", "cpu", _model("second_lite_cpu")) == "torch"
+
+
+@needs_ort
+def test_openvino_bf16_keeps_the_stages_outside_bf16_stages_in_fp32(tmp_path: Path) -> None:
+    if not HAS_OV:
+        pytest.skip("openvino not installed (pip install 'lidar-bench[openvino]')")
+    from bench.deploy.export import export_detector
+    from bench.deploy.runtimes import build_runner
+
+    frame, _ = _frames()
+    det = _model("pillarbin_cpu")
+    export_detector(det, frame, tmp_path / "m.onnx")
+    runner = build_runner(det, "openvino", "bf16", onnx_path=tmp_path / "m.onnx", threads=1)
+    assert runner.stage_precision == {"encoder": "fp32", "backbone": "bf16", "head": "fp32"}
+    assert not runner.use_network and "network" not in runner.graphs
+    with torch.no_grad():
+        voxels = det.voxelizer([frame])
+        bev = det.encoder(voxels)
+        ref = det([frame])
+    assert torch.allclose(runner.encode(voxels), bev, atol=1e-4)          # the pillar net stayed fp32
+    out = runner([frame])
+    diff = max(float((getattr(out, f) - getattr(ref, f)).abs().max()) for f in runner.signature.exported)
+    assert 0 < diff < 0.05                                                 # bf16 in the backbone, and only that

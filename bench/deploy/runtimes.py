@@ -207,14 +207,20 @@ def build_runner(detector: nn.Module, runtime: str, precision: str = "fp32", onn
                            bf16_stages=tuple(bf16_stages or ("backbone",)))
 
 
-def resolve_runtime(runtime: str, device: str) -> str:
-    """``auto`` -> the profile's default deploy path: OpenVINO on a CPU when it is installed (the
-    fastest fp32 runtime of ``results/runtimes/README.md`` on the development machine), else torch."""
+def resolve_runtime(runtime: str, device: str, detector: nn.Module | None = None) -> str:
+    """``auto`` -> the profile's default deploy path, the fastest at fp32 in
+    ``results/runtimes/README.md`` on the development CPU: OpenVINO for detectors whose encoder
+    exports (pillar detectors: 0.64-0.71x the torch fast path's latency) when it is installed and
+    the device is the CPU; torch's fast path otherwise - spconv detectors included, where only the
+    dense part runs in OpenVINO and it was not faster (1.06x, 1.24x in two runs)."""
     if runtime != "auto":
         return runtime
     import importlib.util
 
-    return "openvino" if device == "cpu" and importlib.util.find_spec("openvino") is not None else "torch"
+    from bench.deploy.export import encoder_exports
+
+    pillar = detector is None or encoder_exports(detector)
+    return "openvino" if device == "cpu" and pillar and importlib.util.find_spec("openvino") is not None else "torch"
 
 
 def runtime_version(runtime: str) -> str:
