@@ -16,9 +16,7 @@ What exports (batch 1; the number of pillars / voxels ``V`` is a dynamic axis):
 What does not export, and runs in torch in every runtime's pipeline (so all runtimes share it):
 
 * the voxelizer: its output size is data-dependent Python ints (voxel count, per-frame cap) and
-  large 3D grids sort keys with numpy (``stable_argsort``); spconv's ``PointToVoxel`` is C++
-  with no ONNX form either. What OpenPCDet's and mmdetection3d's deployments do too: voxelize
-  outside the graph;
+  large 3D grids sort keys with numpy (``stable_argsort``);
 * spconv's sparse middle (SECOND-lite, CenterPoint): ``SubMConv3d`` / ``SparseConv3d`` are
   custom C++ kernels with rule generation (hash tables over active sites) and have no ONNX
   symbolic; the dense part after it (RPN + head) exports;

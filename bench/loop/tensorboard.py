@@ -1,4 +1,6 @@
-"""TensorBoard event files of a training run, as OpenPCDet and mmdetection3d users expect them.
+"""TensorBoard event files of a training run, where OpenPCDet users look for them: OpenPCDet's
+``tools/train.py`` opens ``SummaryWriter(log_dir=output_dir / 'tensorboard')`` on rank 0 only,
+and so does this module (``<run dir>/tensorboard``).
 
 With ``log.tensorboard`` on (``auto``, the default, means on when the ``tensorboard`` package is
 installed) the main rank writes ``<run dir>/tensorboard/events.out.tfevents.*``:
