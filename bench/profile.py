@@ -12,7 +12,7 @@ synthetic frames (simulated with :mod:`bench.synth`, hdl64) or real ``.bin`` clo
 with the same ``memory`` and ``speed`` blocks as a training run's metrics.json
 (:mod:`bench.loop.metrics`; protocol in :mod:`bench.loop.timing`). ``precision=bf16`` and
 ``fast_path`` use :class:`models.inference.InferenceDetector` (BN folding, channels-last,
-bf16 autocast). ``runtime=onnxruntime|openvino`` exports the network to ONNX in the run folder
+bf16 autocast). ``runtime=onnxruntime|openvino`` exports the network to ONNX in a temporary folder
 (or reads ``onnx=PATH``, a ``python -m bench.export`` output) and times it in that runtime
 (:mod:`bench.deploy.runtimes`; the speed block gains ``runtime``, ``runtime_version``).
 The default, ``runtime=auto``, is the fastest fp32 deploy path measured on the development CPU:

@@ -126,7 +126,7 @@ def test_profile_cli_times_onnxruntime_on_the_real_frame(tmp_path: Path) -> None
     assert s["runtime"] == "onnxruntime" and s["runtime_threads"] == 1 and "voxelize" in s["outside_runtime"]
     assert set(s["stages_ms"]) == {"voxelize", "encode", "backbone", "head", "postprocess"}
     assert s["flops_per_frame"] > 1e9 and s["latency_ms"]["median"] > 0
-    assert (run / "onnx" / "pointpillars_cpu.onnx").is_file()
+    assert not (run / "onnx").exists()             # the export was temporary
     bad = subprocess.run([sys.executable, "-m", "bench.profile", "runtime=onnxruntime", "precision=bf16",
                           f"points={FRAME}", f"results_dir={tmp_path / 'r2'}"], cwd=tmp_path, env=env,
                          capture_output=True, text=True, timeout=300, check=False)

@@ -22,22 +22,29 @@ from bench.deploy.runtimes import (
 def runtime_runner(cfg: DictConfig, runtime: str, model: nn.Module, example: torch.Tensor,
                    out_dir: Path) -> nn.Module:
     """A :class:`RuntimeDetector` of ``model`` for ``runtime``: the graphs of ``cfg.onnx``
-    (a ``python -m bench.export`` output) or, when null, an export made now into
-    ``<out_dir>/onnx/`` traced on ``example`` (N, 4)."""
+    (a ``python -m bench.export`` output) or, when null, an export made now into a temporary
+    folder, traced on ``example`` (N, 4), and removed once the runtime has loaded it (tens of MB
+    that a results folder should not keep)."""
+    import tempfile
+
     from hydra.utils import to_absolute_path
+
+    def build(path: Path) -> nn.Module:
+        return build_runner(model, runtime, precision=str(cfg.precision), onnx_path=path,
+                            threads=int(cfg.threads) if cfg.threads else None, bf16_stages=list(cfg.bf16_stages))
 
     onnx = cfg.get("onnx")
     if onnx:
         path = Path(to_absolute_path(str(onnx)))
         if not path.is_file():
             raise FileNotFoundError(f"onnx={onnx}: {path} does not exist (python -m bench.export writes it)")
-    else:
-        from bench.deploy.export import export_detector
+        return build(path)
+    from bench.deploy.export import export_detector
 
-        path = out_dir / "onnx" / f"{cfg.model.name}.onnx"
+    with tempfile.TemporaryDirectory(prefix="bench_export_") as tmp:
+        path = Path(tmp) / f"{cfg.model.name}.onnx"
         export_detector(model.eval(), example, path)
-    return build_runner(model, runtime, precision=str(cfg.precision), onnx_path=path,
-                        threads=int(cfg.threads) if cfg.threads else None, bf16_stages=list(cfg.bf16_stages))
+        return build(path)
 
 
 def runtime_block(runtime: str, runner: nn.Module) -> dict[str, Any]:

@@ -1,0 +1,7 @@
+- model=pointpillars
+- points=../shared/kitti_samples/training/velodyne_reduced/000134.bin
+- device=cpu
+- warmup=3
+- iterations=10
+- runtime=openvino
+- results_dir=results/runtimes
