@@ -15,8 +15,9 @@ with the same ``memory`` and ``speed`` blocks as a training run's metrics.json
 bf16 autocast). ``runtime=onnxruntime|openvino`` exports the network to ONNX in a temporary folder
 (or reads ``onnx=PATH``, a ``python -m bench.export`` output) and times it in that runtime
 (:mod:`bench.deploy.runtimes`; the speed block gains ``runtime``, ``runtime_version``).
-The default, ``runtime=auto``, is the fastest fp32 deploy path measured on the development CPU:
-OpenVINO when it is installed and the device is the CPU, else torch's fast path.
+The default, ``runtime=auto``, is the fastest fp32 deploy path measured on the development CPU
+(``results/runtimes/NOTES.md``): OpenVINO for pillar detectors on the CPU when it is installed,
+else torch's fast path (and the plain torch model with ``fast_path=false``).
 """
 from __future__ import annotations
 
@@ -100,7 +101,8 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     model = engine.build_detector(cfg.model)
     from bench.deploy.runtimes import check_choice, resolve_runtime
 
-    runtime = resolve_runtime(str(cfg.get("runtime", "torch")), device, model)
+    asked = str(cfg.get("runtime", "torch"))
+    runtime = resolve_runtime("torch" if asked == "auto" and not cfg.fast_path else asked, device, model)
     check_choice(runtime, str(cfg.precision))
     if runtime != "torch" and device != "cpu":
         raise ValueError(f"runtime={runtime} runs on the CPU here; use device=cpu (got device={device})")

@@ -9,7 +9,7 @@ device: auto              # cpu | cuda | cuda:N | auto
 precision: fp32           # fp32 | bf16 (models.inference.InferenceDetector)
 bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in bf16
 fast_path: true           # BN folding + channels-last (models.inference); false = the plain Detector
-runtime: auto             # auto (openvino on a CPU when installed, else torch: results/runtimes/README.md) | torch | onnxruntime | openvino
+runtime: auto             # auto: openvino for pillar detectors on a CPU when installed, else torch (results/runtimes/NOTES.md) | torch | onnxruntime | openvino
 onnx: null                # with an ONNX runtime: a python -m bench.export output; null = export into the run folder
 checkpoint: null          # a bench.train checkpoint (.pt), an OpenPCDet one (model_state) or a state dict
 points: null              # KITTI .bin file(s): one path or a list; null = synthetic frames

@@ -186,3 +186,22 @@ def test_openvino_bf16_keeps_the_stages_outside_bf16_stages_in_fp32(tmp_path: Pa
     out = runner([frame])
     diff = max(float((getattr(out, f) - getattr(ref, f)).abs().max()) for f in runner.signature.exported)
     assert 0 < diff < 0.05                                                 # bf16 in the backbone, and only that
+
+
+@needs_ort
+def test_profile_refuses_an_export_of_other_weights(tmp_path: Path) -> None:
+    from omegaconf import OmegaConf
+
+    from bench.deploy.export import export_detector
+    from bench.deploy.profile import runtime_runner
+
+    frame, _ = _frames()
+    other = _model("pointpillars_cpu")
+    export_detector(other, frame, tmp_path / "m.onnx")
+    torch.manual_seed(1)
+    model = build_detector(compose_model("pointpillars_cpu")).eval()
+    cfg = OmegaConf.create({"onnx": str(tmp_path / "m.onnx"), "precision": "fp32", "threads": 1,
+                            "bf16_stages": ["backbone"], "model": {"name": "pointpillars_cpu"}})
+    with pytest.raises(ValueError, match="exported from other weights"):
+        runtime_runner(cfg, "onnxruntime", model, frame, tmp_path)
+    assert runtime_runner(cfg, "onnxruntime", other, frame, tmp_path).runtime == "onnxruntime"

@@ -38,13 +38,29 @@ def runtime_runner(cfg: DictConfig, runtime: str, model: nn.Module, example: tor
         path = Path(to_absolute_path(str(onnx)))
         if not path.is_file():
             raise FileNotFoundError(f"onnx={onnx}: {path} does not exist (python -m bench.export writes it)")
-        return build(path)
+        runner = build(path)
+        diff = head_difference(runner, model, example)
+        if str(cfg.precision) == "fp32" and diff > WEIGHTS_TOLERANCE:
+            raise ValueError(f"onnx={onnx}: its head maps differ from this model's by {diff:.3g} on the first frame "
+                             f"(> {WEIGHTS_TOLERANCE}); was it exported from other weights? Give the same "
+                             f"checkpoint= to bench.export and bench.profile")
+        return runner
     from bench.deploy.export import export_detector
 
     with tempfile.TemporaryDirectory(prefix="bench_export_") as tmp:
         path = Path(tmp) / f"{cfg.model.name}.onnx"
         export_detector(model.eval(), example, path)
         return build(path)
+
+
+WEIGHTS_TOLERANCE = 1e-3   # fp32 graphs reproduce torch within 1e-4 (tests/test_deploy.py); far above: other weights
+
+
+def head_difference(runner: nn.Module, model: nn.Module, points: torch.Tensor) -> float:
+    """Largest |runner - model| over the head maps of one frame (N, 4)."""
+    with torch.no_grad():
+        a, b = runner([points]), model([points])
+    return max(float((x - y).abs().max()) for x, y in zip(a, b) if x is not None and x.numel())
 
 
 def runtime_block(runtime: str, runner: nn.Module) -> dict[str, Any]:
