@@ -93,8 +93,8 @@ def load_weights(model: torch.nn.Module, checkpoint: str) -> str:
 def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     """Build, optionally load, time and measure the detector; returns the profile record."""
     device = engine.resolve_device(cfg.device)
-    if cfg.precision not in ("fp32", "bf16"):
-        raise ValueError(f"precision={cfg.precision!r}: valid choices are fp32, bf16")
+    if cfg.precision not in ("fp32", "bf16", "int8"):
+        raise ValueError(f"precision={cfg.precision!r}: valid choices are fp32, bf16, int8 (int8: runtime=onnxruntime)")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     seeding.seed_everything(int(cfg.seed))
@@ -102,7 +102,9 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     from bench.deploy.runtimes import check_choice, resolve_runtime
 
     asked = str(cfg.get("runtime", "torch"))
-    runtime = resolve_runtime("torch" if asked == "auto" and not cfg.fast_path else asked, device, model)
+    if asked == "auto" and (not cfg.fast_path or cfg.precision == "int8"):
+        asked = "onnxruntime" if cfg.precision == "int8" else "torch"   # int8 exists in onnxruntime only
+    runtime = resolve_runtime(asked, device, model)
     check_choice(runtime, str(cfg.precision))
     if runtime != "torch" and device != "cpu":
         raise ValueError(f"runtime={runtime} runs on the CPU here; use device=cpu (got device={device})")
@@ -116,7 +118,7 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     if runtime != "torch":
         from bench.deploy.profile import runtime_runner
 
-        runner = runtime_runner(cfg, runtime, model, clouds[0], out_dir)
+        runner = runtime_runner(cfg, runtime, model, clouds[0], out_dir, calibration=clouds)
     elif cfg.fast_path or cfg.precision != "fp32":
         from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 

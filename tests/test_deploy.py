@@ -205,3 +205,27 @@ def test_profile_refuses_an_export_of_other_weights(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="exported from other weights"):
         runtime_runner(cfg, "onnxruntime", model, frame, tmp_path)
     assert runtime_runner(cfg, "onnxruntime", other, frame, tmp_path).runtime == "onnxruntime"
+
+
+@needs_ort
+def test_onnxruntime_int8_quantises_the_backbone_only(tmp_path: Path) -> None:
+    from bench.deploy.export import export_detector
+    from bench.deploy.runtimes import build_runner
+
+    frame, other = _frames()
+    det = _model("pointpillars_cpu")
+    export_detector(det, frame, tmp_path / "m.onnx")
+    with pytest.raises(ValueError, match="calibration"):
+        build_runner(det, "onnxruntime", "int8", onnx_path=tmp_path / "m.onnx", threads=1)
+    runner = build_runner(det, "onnxruntime", "int8", onnx_path=tmp_path / "m.onnx", threads=1, calibration=[other])
+    assert runner.stage_precision == {"encoder": "fp32", "backbone": "int8", "head": "fp32"} and not runner.use_network
+    with torch.no_grad():
+        voxels = det.voxelizer([frame])
+        bev = det.encoder(voxels)
+        feats = det.backbone(bev)
+    assert torch.allclose(runner.encode(voxels), bev, atol=1e-4)          # the pillar net stayed fp32
+    q = runner.backbone(bev)
+    # Quantised (not equal) and close on average; the largest single error is ~12 % of the map's
+    # maximum here (calibrated on another frame), which is why int8 AP is left unclaimed.
+    rel = float((q - feats).abs().mean() / feats.abs().mean())
+    assert 0 < rel < 0.05, rel

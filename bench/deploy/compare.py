@@ -57,7 +57,7 @@ def build_runners(model: torch.nn.Module, frame: torch.Tensor, runners: Sequence
     path = onnx_dir / "model.onnx"
     if any(rt != "torch" for rt, _ in runners):
         export_detector(model, frame, path)
-    return {f"{rt}/{p}": build_runner(model, rt, p, onnx_path=path) for rt, p in runners}
+    return {f"{rt}/{p}": build_runner(model, rt, p, onnx_path=path, calibration=[frame]) for rt, p in runners}
 
 
 def interleaved_latency(runners: dict[str, torch.nn.Module], frame: torch.Tensor, warmup: int, rounds: int,

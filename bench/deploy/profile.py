@@ -20,7 +20,7 @@ from bench.deploy.runtimes import (
 
 
 def runtime_runner(cfg: DictConfig, runtime: str, model: nn.Module, example: torch.Tensor,
-                   out_dir: Path) -> nn.Module:
+                   out_dir: Path, calibration: list[torch.Tensor] | None = None) -> nn.Module:
     """A :class:`RuntimeDetector` of ``model`` for ``runtime``: the graphs of ``cfg.onnx``
     (a ``python -m bench.export`` output) or, when null, an export made now into a temporary
     folder, traced on ``example`` (N, 4), and removed once the runtime has loaded it (tens of MB
@@ -31,7 +31,8 @@ def runtime_runner(cfg: DictConfig, runtime: str, model: nn.Module, example: tor
 
     def build(path: Path) -> nn.Module:
         return build_runner(model, runtime, precision=str(cfg.precision), onnx_path=path,
-                            threads=int(cfg.threads) if cfg.threads else None, bf16_stages=list(cfg.bf16_stages))
+                            threads=int(cfg.threads) if cfg.threads else None, bf16_stages=list(cfg.bf16_stages),
+                            calibration=calibration or [example])
 
     onnx = cfg.get("onnx")
     if onnx:

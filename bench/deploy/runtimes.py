@@ -19,9 +19,10 @@ The voxelizer and post-processing (and spconv middles) run in torch for every ru
 Precisions: ``fp32`` everywhere; ``bf16`` in torch (autocast of ``bf16_stages``) and OpenVINO
 (``INFERENCE_PRECISION_HINT=bf16`` for the stage graphs in ``bf16_stages``, default the backbone
 as torch's, the others compiled f32: a bf16 pillar net rounds raw coordinates, see
-``models/inference.py``); ONNX Runtime's CPU provider has no bf16
-convolution kernels and int8 needs a calibrated quantisation that this module does not make:
-those combinations raise :class:`UnsupportedPrecision` naming them.
+``models/inference.py``); ``int8`` in ONNX Runtime (the backbone graph quantised statically,
+calibrated on the ``calibration`` clouds, :mod:`bench.deploy.quantize`). ONNX Runtime's CPU
+provider has no bf16 convolution kernels and OpenVINO's int8 needs NNCF: those combinations
+raise :class:`UnsupportedPrecision` naming them.
 """
 from __future__ import annotations
 
@@ -37,7 +38,8 @@ from bench.deploy.export import VOXEL_INPUTS, head_signature, load_manifest
 from models.types import FramePredictions, Voxels
 
 RUNTIMES = ("torch", "onnxruntime", "openvino")
-PRECISIONS = {"torch": ("fp32", "bf16"), "onnxruntime": ("fp32",), "openvino": ("fp32", "bf16")}
+PRECISIONS = {"torch": ("fp32", "bf16"), "onnxruntime": ("fp32", "int8"), "openvino": ("fp32", "bf16")}
+INT8_STAGES = ("backbone",)   # bench.deploy.quantize: only the backbone is quantised
 EXTRAS = {"onnxruntime": "onnx", "openvino": "openvino"}
 
 Graph = Callable[[dict[str, np.ndarray]], list[np.ndarray]]
@@ -52,9 +54,9 @@ def check_choice(runtime: str, precision: str) -> None:
     if runtime not in RUNTIMES:
         raise ValueError(f"runtime={runtime!r}: valid choices are {', '.join(RUNTIMES)}")
     if precision not in PRECISIONS[runtime]:
-        why = {"onnxruntime": "ONNX Runtime's CPU provider has no bf16 conv kernels; int8 needs a calibrated "
-                              "quantisation, not made here"}.get(runtime, "int8 needs a calibrated quantisation, "
-                                                                           "not made here")
+        why = {"onnxruntime": "ONNX Runtime's CPU provider has no bf16 conv kernels",
+               "openvino": "int8 needs NNCF post-training quantisation, not made here",
+               "torch": "int8 is made for onnxruntime only"}[runtime]
         raise UnsupportedPrecision(f"precision={precision!r} with runtime={runtime}: supported here are "
                                    f"{', '.join(PRECISIONS[runtime])} ({why})")
 
@@ -110,7 +112,8 @@ class RuntimeDetector(nn.Module):
     post-processing stay in torch. Call -> raw head output (the torch head's NamedTuple)."""
 
     def __init__(self, detector: nn.Module, runtime: str, onnx_path: str | Path, precision: str = "fp32",
-                 threads: int | None = None, bf16_stages: Sequence[str] = ("backbone",)) -> None:
+                 threads: int | None = None, bf16_stages: Sequence[str] = ("backbone",),
+                 calibration: Sequence[Tensor] = ()) -> None:
         super().__init__()
         check_choice(runtime, precision)
         if runtime == "torch":
@@ -125,7 +128,9 @@ class RuntimeDetector(nn.Module):
             raise ValueError(f"{path}: exported head outputs {self.manifest['head']['exported']} do not match this "
                              f"detector's {list(self.signature.exported)} (exported from another model?)")
         stages = [st for st in self.manifest["graphs"] if st != "network"]
-        self.stage_precision = {st: precision if precision == "fp32" or st in bf16_stages else "fp32" for st in stages}
+        low = INT8_STAGES if precision == "int8" else bf16_stages
+        self.stage_precision = {st: precision if precision == "fp32" or st in low else "fp32" for st in stages}
+        self._calibration = list(calibration)
         # One precision for every stage: the one-graph network runs end to end; mixed (bf16 in
         # some stages only, as torch's bf16_stages) chains the stage graphs.
         self.use_network = len(set(self.stage_precision.values())) == 1
@@ -136,9 +141,25 @@ class RuntimeDetector(nn.Module):
         self._bev_shape = (1, self.detector.encoder.out_channels, g.height, g.width)
 
     def _load(self, path: Path, precision: str) -> Graph:
+        if self.runtime == "onnxruntime" and precision == "int8":
+            return self._int8_backbone(path)
         if self.runtime == "onnxruntime":
             return onnxruntime_graph(path, self.threads)
         return openvino_graph(path, self.threads, precision)
+
+    def _int8_backbone(self, path: Path) -> Graph:
+        """The backbone graph quantised on the BEV maps of the calibration clouds (torch encoder)."""
+        import tempfile
+
+        from bench.deploy.quantize import quantize_graph
+
+        if not self._calibration:
+            raise ValueError("precision=int8 needs calibration clouds (the profile passes its frames)")
+        with torch.no_grad():
+            feeds = [{"bev": self.detector.encoder(self.detector.voxelizer([c])).contiguous().numpy()}
+                     for c in self._calibration]
+        with tempfile.TemporaryDirectory(prefix="bench_int8_") as tmp:
+            return onnxruntime_graph(quantize_graph(path, Path(tmp) / "backbone.int8.onnx", feeds), self.threads)
 
     @staticmethod
     def _voxel_feeds(voxels: Voxels) -> dict[str, np.ndarray]:
@@ -193,7 +214,8 @@ class RuntimeDetector(nn.Module):
 
 
 def build_runner(detector: nn.Module, runtime: str, precision: str = "fp32", onnx_path: str | Path | None = None,
-                 bf16_stages: Sequence[str] | None = None, threads: int | None = None) -> nn.Module:
+                 bf16_stages: Sequence[str] | None = None, threads: int | None = None,
+                 calibration: Sequence[Tensor] = ()) -> nn.Module:
     """The object the profile times for ``runtime`` (see the module doc); ``onnx_path`` is an
     export of ``detector`` (:func:`bench.deploy.export.export_detector`) for the ONNX runtimes."""
     check_choice(runtime, precision)
@@ -204,7 +226,7 @@ def build_runner(detector: nn.Module, runtime: str, precision: str = "fp32", onn
     if onnx_path is None:
         raise ValueError(f"runtime={runtime} needs an ONNX export of the detector (onnx_path)")
     return RuntimeDetector(detector, runtime, onnx_path, precision=precision, threads=threads,
-                           bf16_stages=tuple(bf16_stages or ("backbone",)))
+                           bf16_stages=tuple(bf16_stages or ("backbone",)), calibration=calibration)
 
 
 def resolve_runtime(runtime: str, device: str, detector: nn.Module | None = None) -> str:
