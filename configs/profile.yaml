@@ -6,7 +6,7 @@ defaults:
 
 seed: 0
 device: auto              # cpu | cuda | cuda:N | auto
-precision: fp32           # fp32 | bf16 (models.inference.InferenceDetector)
+precision: fp32           # fp32 | bf16 (torch, openvino) | int8 (onnxruntime: bench.deploy.quantize)
 bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in bf16
 fast_path: true           # BN folding + channels-last (models.inference); false = the plain Detector
 runtime: auto             # auto: openvino for pillar detectors on a CPU when installed, else torch (results/runtimes/NOTES.md) | torch | onnxruntime | openvino
