@@ -1,4 +1,5 @@
-"""``python -m bench.profile model=NAME [checkpoint=PATH] [points=FILE.bin] [device=cpu|cuda] [precision=fp32|bf16]``
+"""``python -m bench.profile model=NAME [checkpoint=PATH] [points=FILE.bin] [device=cpu|cuda] [precision=fp32|bf16|int8]
+[runtime=auto|torch|onnxruntime|openvino]``
 
 A thin wrapper over :func:`bench.loop.profiling.profile` (also :func:`bench.api.profile`):
 memory and speed of a detector without training. Writes

@@ -42,7 +42,7 @@ def toy_frame(seed: int, num_ground: int = 2000, per_object: int = 60) -> tuple[
     rng = np.random.default_rng(seed)
     calib = toy_calib()
     rows = []
-    for name, x, y, l, w, h, yaw in _OBJECTS:
+    for _name, x, y, l, w, h, yaw in _OBJECTS:
         rows.append([x + rng.uniform(-1, 1), y + rng.uniform(-1, 1), GROUND_Z + h / 2, l, w, h,
                      yaw + rng.uniform(-0.2, 0.2)])
     boxes = torch.tensor(rows, dtype=torch.float64)

@@ -35,7 +35,7 @@ def random_boxes(n: int, gen: torch.Generator, grid: BEVGrid = GRID) -> tuple[to
 def perfect_output(head: BinHead, t: BinTargets, bsz: int) -> BinHeadOutput:
     """The head output a perfect network would give: high logits at the target bins, the encoded
     residuals in the target bins, background everywhere else."""
-    g, c = head.grid, len(head.class_names)
+    g, _c = head.grid, len(head.class_names)
     h, w = g.height, g.width
     maps = [torch.zeros(bsz, n, h, w) for n in head.split_sizes]
     heat, xb, xr, yb, yr, yab, yar, sb, sr, z = maps

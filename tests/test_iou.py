@@ -22,7 +22,7 @@ def _clip(subject: list[tuple[float, float]], clipper: list[tuple[float, float]]
         if not inp:
             break
 
-        def side(p):
+        def side(p, a=a, b=b):
             return (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
 
         for i in range(len(inp)):

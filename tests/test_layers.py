@@ -9,6 +9,7 @@ From the ground up (a module may import its own layer and the ones below, never 
     data    bench.data                         KITTI reading and writing, datasets, augmentation
     synth   bench.synth                        the LiDAR simulator (writes KITTI-format data)
     eval    bench.eval                         metrics only: KITTI AP, recall, label files
+    deploy  bench.deploy                       ONNX export and the deployment runtimes (ONNX Runtime, OpenVINO)
     loop    bench.loop, bench.distributed      training, evaluation and profiling of one detector
     study   bench.pose                         the leader-follower pose study's parts
     api     bench.api, bench.cli_errors        the Python API: train, evaluate, profile, load; one-line errors
@@ -36,11 +37,13 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("data", ("bench.data",)),
     ("synth", ("bench.synth",)),
     ("eval", ("bench.eval",)),
+    ("deploy", ("bench.deploy",)),
     ("loop", ("bench.loop", "bench.distributed")),
     ("study", ("bench.pose",)),
     ("api", ("bench.api", "bench.cli_errors")),
     ("apps", ("bench.train", "bench.profile", "bench.leaderboard", "bench.pose_study", "bench.export",
-              "bench.eval.__main__", "bench.synth.__main__")),
+              "bench.eval.__main__", "bench.synth.__main__",
+              "bench.deploy.compare")),
 ]
 # The top-level package ``bench`` imports nothing of its own: it sits with the core.
 EXACT = {"bench": 0}

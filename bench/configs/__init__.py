@@ -18,9 +18,9 @@ CONFIG_DIR = Path(__file__).resolve().parent
 # Keys that identify a run but not its configuration: seeds of one configuration share a group.
 # The one list: the leaderboard's grouping (bench.loop.config.config_group_key) and the run name
 # (train.yaml's override_dirname.exclude_keys, through the ``run_name_excluded`` resolver) read it.
-IDENTITY_KEYS = ("seed", "run_name", "results_dir", "data_dir", "resume", "device", "threads")
+IDENTITY_KEYS = ("seed", "run_name", "results_dir", "data_dir", "resume", "device", "threads", "log")
 # Left out of the run name's suffix as well: already in its prefix, or changing no result.
-RUN_NAME_EXCLUDED = IDENTITY_KEYS + ("model", "dataset", "experiment", "dist.timeout_s")
+RUN_NAME_EXCLUDED = IDENTITY_KEYS + ("model", "dataset", "experiment", "dist.timeout_s", "log.tensorboard")
 
 
 def register_resolvers() -> None:

@@ -24,6 +24,9 @@ dist:
   sync_bn: false        # synchronised BatchNorm (statistics over the global batch; CPU and CUDA)
   timeout_s: 300        # every collective fails after this long (a dead or hung rank stops the job)
 
+log:
+  tensorboard: auto     # true | false | auto (on when tensorboard is installed): <run dir>/tensorboard/ event files
+
 eval:
   every: null           # also score the val split every N epochs during training: learning curve, best
                         # checkpoint, plateau (docs/learning_curves.md); null = only at the end

@@ -9,7 +9,12 @@ synthetic frames (simulated with :mod:`bench.synth`, hdl64) or real ``.bin`` clo
 with the same ``memory`` and ``speed`` blocks as a training run's metrics.json
 (:mod:`bench.loop.metrics`; protocol in :mod:`bench.loop.timing`). ``precision=bf16`` and
 ``fast_path`` use :class:`models.inference.InferenceDetector` (BN folding, channels-last,
-bf16 autocast).
+bf16 autocast). ``runtime=onnxruntime|openvino`` exports the network to ONNX in a temporary folder
+(or reads ``onnx=PATH``, a ``python -m bench.export`` output) and times it in that runtime
+(:mod:`bench.deploy.runtimes`; the speed block gains ``runtime``, ``runtime_version``).
+The default, ``runtime=auto``, is the fastest fp32 deploy path measured on the development CPU
+(``results/runtimes/NOTES.md``): OpenVINO for pillar detectors on the CPU when it is installed,
+else torch's fast path (and the plain torch model with ``fast_path=false``).
 """
 from __future__ import annotations
 
@@ -23,6 +28,8 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from bench.data.kitti import read_points
 from bench.data.painting import PAINTED_FEATURES, paint
+from bench.deploy.profile import runtime_block, runtime_runner
+from bench.deploy.runtimes import check_choice, resolve_runtime
 from bench.io_atomic import atomic_write_json
 from bench.loop import engine, metrics, seeding
 from bench.loop.checkpoint import load_weights
@@ -71,12 +78,19 @@ def load_clouds(points: str | Sequence[str] | None, synthetic: DictConfig | dict
 def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     """Build, optionally load, time and measure the detector; returns the profile record."""
     device = engine.resolve_device(cfg.device)
-    if cfg.precision not in ("fp32", "bf16"):
-        raise ValueError(f"precision={cfg.precision!r}: valid choices are fp32, bf16")
+    if cfg.precision not in ("fp32", "bf16", "int8"):
+        raise ValueError(f"precision={cfg.precision!r}: valid choices are fp32, bf16, int8 (int8: runtime=onnxruntime)")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     seeding.seed_everything(int(cfg.seed))
     model = build_detector(cfg.model)
+    asked = str(cfg.get("runtime", "torch"))
+    if asked == "auto" and (not cfg.fast_path or cfg.precision == "int8"):
+        asked = "onnxruntime" if cfg.precision == "int8" else "torch"   # int8 exists in onnxruntime only
+    runtime = resolve_runtime(asked, device, model)
+    check_choice(runtime, str(cfg.precision))
+    if runtime != "torch" and device != "cpu":
+        raise ValueError(f"runtime={runtime} runs on the CPU here; use device=cpu (got device={device})")
     source_ckpt = load_weights(model, to_absolute_path(str(cfg.checkpoint))) if cfg.checkpoint else "random weights (seed %d)" % cfg.seed
     model = model.to(device).eval()
     params = count_parameters(model)
@@ -85,12 +99,16 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
                                  int(cfg.model.get("num_point_features", 4)))
     clouds = [c.to(device) for c in clouds]
     runner: torch.nn.Module = model
-    if cfg.fast_path or cfg.precision != "fp32":
+    if runtime != "torch":
+        runner = runtime_runner(cfg, runtime, model, clouds[0], out_dir, calibration=clouds)
+    elif cfg.fast_path or cfg.precision != "fp32":
         runner = InferenceDetector(model, precision=cfg.precision,
                                    bf16_stages=tuple(cfg.get("bf16_stages", DEFAULT_BF16_STAGES)))
     with PeakMemory(device) as mem:
         speed = measure_speed(runner, clouds, device, warmup=int(cfg.warmup), iterations=int(cfg.iterations),
-                              precision=str(cfg.precision), params=params)
+                              precision=str(cfg.precision), params=params,
+                              flops_model=model if runtime != "torch" else None)
+    speed.update(runtime_block(runtime, runner))
     record = {"schema_version": metrics.SCHEMA_VERSION, "model": cfg.model.name, "device": device,
               "precision": cfg.precision, "checkpoint": source_ckpt,
               "frames": {"source": source, "count": len(clouds), "points_per_frame": [int(c.shape[0]) for c in clouds]},

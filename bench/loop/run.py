@@ -46,13 +46,14 @@ from bench.loop.evaluate import evaluate_detector, score_val
 from bench.loop.memory import PeakMemory
 from bench.loop.run_lock import hold
 from bench.loop.signals import Interrupted, StopRequest
+from bench.loop.tensorboard import open_logger
 from models.build import build_detector
 
 log = logging.getLogger("bench.train")
 
 # Files and folders a fresh (non-resumed) run clears from a previous run of the same name.
 _RUN_ARTIFACTS = ("metrics.json", "checkpoints", "predictions", "bev", "recall.csv", "recall.png",
-                  "pr_3d.png", "pr_bev.png", "curve.csv", "curve.png")
+                  "pr_3d.png", "pr_bev.png", "curve.csv", "curve.png", "tensorboard")
 
 
 def _clear_previous(run_dir: Path) -> None:
@@ -83,7 +84,8 @@ def per_rank_batch(batch_size: int, ctx: D.DistContext) -> int:
 def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckpt_dir: Path,
         config_key: str, stop: StopRequest, ctx: D.DistContext | None = None,
         score: Callable[[], dict[str, Any] | None] | None = None, curve: LearningCurve | None = None,
-        publish: Callable[[LearningCurve], None] | None = None) -> dict[str, Any]:
+        publish: Callable[[LearningCurve], None] | None = None,
+        on_step: Callable[..., None] | None = None) -> dict[str, Any]:
     """The training phase: epochs of :func:`engine.train_one_epoch` with a checkpoint after each.
 
     Learning curve (:mod:`bench.loop.curve`): with ``eval.every=N`` and a ``score`` function
@@ -207,7 +209,7 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
             model, loader, optimizer, scheduler, device=device, epoch=epoch, num_batches=per_epoch, step=step,
             start_batch=start_batch, resume_rng=resume_rng if start_batch else None, grad_clip=t.grad_clip,
             amp=use_amp, amp_dtype=amp_dtype, scaler=scaler, stop=stop, progress=t.progress and ctx.is_main,
-            sums=resume_sums if start_batch else None, loss_fn=loss_fn,
+            sums=resume_sums if start_batch else None, loss_fn=loss_fn, on_step=on_step,
             desc=f"epoch {epoch + 1}/{cap}")
         step = res.step
         lc.clock.train_wall_s += time.perf_counter() - wall0
@@ -298,6 +300,9 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
             model = D.sync_batchnorm(model, device)
         model = model.to(device)
         ckpt_dir = run_dir / "checkpoints"
+        tb = open_logger((cfg.get("log") or {}).get("tensorboard", "auto"), run_dir, main, ctx.world_size)
+        if tb is not None:
+            stack.callback(tb.close)
 
         def publish(curve: LearningCurve) -> None:  # each point as it comes: long runs show progress
             record["curve"] = list(curve.points)
@@ -307,12 +312,14 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
         score = (lambda: score_val(cfg, model, val_ds, device, ckpt_dir, stop, ctx)) if lc.settings.every else None
         with PeakMemory(device) as train_mem:
             record["train"] = fit(cfg, model, train_ds, device, ckpt_dir, key, stop, ctx, score=score, curve=lc,
-                                  publish=publish)
+                                  publish=publish, on_step=tb.on_step if tb else None)
         record["memory"] = {"train": train_mem.as_dict(), "inference": None}
         write()
         model = D.revert_sync_batchnorm(model)  # evaluation and timing use the plain layers
         t_eval = time.perf_counter()
         ev = evaluate_detector(cfg, model, val_ds, device, run_dir, stop, ctx)
+        if ev is not None and tb is not None:
+            tb.on_evaluation(record["train"]["iterations"], ev["ap"], ev["recall"])
         if ev is not None:
             record["memory"]["inference"] = ev.pop("inference_memory")
             # Per split: NaN/inf points dropped and empty clouds, in train and in val alike.

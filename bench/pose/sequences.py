@@ -220,7 +220,7 @@ def build_sequence(cfg: SequenceConfig, seed: int, out_dir: str | Path, name: st
         frac = scan.occluded_fraction
         occ[i] = frac[li]
         npts[i] = int((scan.hit == li).sum())
-        for k, o in enumerate(scene.objects):
+        for _k, o in enumerate(scene.objects):
             if o.cls == "Car":
                 cars.append(np.concatenate([[i], o.box]))
             elif o.cls == "Van":

@@ -212,7 +212,7 @@ class VoxelNetEncoder(nn.Module):
         self.middle, self.grid_shape, self.out_depth = middle, (nz, ny, nx), depth
         self.vfe = StackedVFE(num_point_features, vfe_channels, vfe_out_channels)
         chans = [vfe_out_channels, *middle_channels]
-        for i, (k, s, p) in enumerate(_Z_LAYOUT):
+        for i, (_k, s, p) in enumerate(_Z_LAYOUT):
             stride, pad = (s, 1, 1), (p, 1, 1)
             if middle == "sparse":
                 block: nn.Module = spconv.SparseSequential(
