@@ -19,7 +19,8 @@ from hydra.utils import to_absolute_path
 from omegaconf import DictConfig
 
 from bench.configs import CONFIG_DIR
-from bench.deploy.export import compare_with_onnxruntime, export_detector
+from bench.deploy.export import export_detector
+from bench.deploy.runtimes import compare_with_onnxruntime
 from bench.io_atomic import atomic_write_json
 from bench.loop import engine, seeding
 from bench.loop.checkpoint import load_weights

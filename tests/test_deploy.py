@@ -47,7 +47,8 @@ def _model(name: str):
 def test_exported_graphs_equal_torch_on_the_real_frame(name: str, tmp_path: Path) -> None:
     if name.startswith("second") and importlib.util.find_spec("spconv") is None:
         pytest.skip("spconv not installed")
-    from bench.deploy.export import compare_with_onnxruntime, export_detector
+    from bench.deploy.export import export_detector
+    from bench.deploy.runtimes import compare_with_onnxruntime
 
     frame, other = _frames()
     det = _model(name)

@@ -36,11 +36,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
-from bench.deploy.runtimes import onnxruntime_graph
 from bench.io_atomic import atomic_path, atomic_write_json
 from models.encoders.pillar import PillarEncoder
 from models.types import Voxels
@@ -244,22 +242,3 @@ def torch_reference(detector: nn.Module, inputs: dict[str, tuple[Tensor, ...]]) 
     heads = dict(zip(sig.exported, head))
     return {"network": heads, "encoder": {"bev": inputs["backbone"][0]}, "backbone": {"features": inputs["head"][0]},
             "head": heads}
-
-
-def compare_with_onnxruntime(detector: nn.Module, onnx_path: str | Path, points: Tensor,
-                             return_reference: bool = False) -> Any:
-    """Run every exported graph in ONNX Runtime on ``points``; max |graph - torch| per graph output
-    (``{graph: {output: diff}}``), with ``return_reference`` also the torch outputs compared."""
-    path = Path(onnx_path)
-    manifest = load_manifest(path)
-    inputs = example_inputs(detector, points)
-    ref = torch_reference(detector, inputs)
-    feeds = {"features": inputs["encoder"][0], "num_points": inputs["encoder"][1], "coords": inputs["encoder"][2],
-             "bev": inputs["backbone"][0]}
-    diffs: dict[str, dict[str, float]] = {}
-    for stage, g in manifest["graphs"].items():
-        run = onnxruntime_graph(path.parent / g["file"], threads=torch.get_num_threads())
-        src = {"backbone": {"bev": inputs["backbone"][0]}, "head": {"features": inputs["head"][0]}}.get(stage, feeds)
-        outs = run({n: src[n].numpy() for n in g["inputs"]})
-        diffs[stage] = {n: float(np.abs(o - ref[stage][n].numpy()).max()) for n, o in zip(g["outputs"], outs)}
-    return (diffs, ref) if return_reference else diffs

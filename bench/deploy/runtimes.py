@@ -36,7 +36,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from bench.deploy.export import VOXEL_INPUTS, encoder_exports, head_signature, load_manifest
+from bench.deploy.export import (
+    VOXEL_INPUTS,
+    encoder_exports,
+    example_inputs,
+    head_signature,
+    load_manifest,
+    torch_reference,
+)
 from bench.deploy.quantize import quantize_graph
 from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 from models.types import FramePredictions, Voxels
@@ -245,3 +252,22 @@ def runtime_version(runtime: str) -> str:
     if runtime == "torch":
         return torch.__version__
     return str(_import(runtime).__version__)
+
+
+def compare_with_onnxruntime(detector: nn.Module, onnx_path: str | Path, points: Tensor,
+                             return_reference: bool = False) -> Any:
+    """Run every exported graph in ONNX Runtime on ``points``; max |graph - torch| per graph output
+    (``{graph: {output: diff}}``), with ``return_reference`` also the torch outputs compared."""
+    path = Path(onnx_path)
+    manifest = load_manifest(path)
+    inputs = example_inputs(detector, points)
+    ref = torch_reference(detector, inputs)
+    feeds = {"features": inputs["encoder"][0], "num_points": inputs["encoder"][1], "coords": inputs["encoder"][2],
+             "bev": inputs["backbone"][0]}
+    diffs: dict[str, dict[str, float]] = {}
+    for stage, g in manifest["graphs"].items():
+        run = onnxruntime_graph(path.parent / g["file"], threads=torch.get_num_threads())
+        src = {"backbone": {"bev": inputs["backbone"][0]}, "head": {"features": inputs["head"][0]}}.get(stage, feeds)
+        outs = run({n: src[n].numpy() for n in g["inputs"]})
+        diffs[stage] = {n: float(np.abs(o - ref[stage][n].numpy()).max()) for n, o in zip(g["outputs"], outs)}
+    return (diffs, ref) if return_reference else diffs
