@@ -7,6 +7,7 @@ reader can see what flows where and the profiler can time each stage on its own.
 """
 from __future__ import annotations
 
+import contextlib
 from typing import Any, Callable, Sequence
 
 import torch
@@ -67,13 +68,35 @@ class Detector(nn.Module):
             raise ValueError(f"head grid {head_grid} does not match the backbone's output grid {grid}")
         self.postprocess = postprocess
 
+    # Training-speed options (bench.loop.train_speed.apply): in training mode the stages named in
+    # ``train_bf16_stages`` run under CPU bf16 autocast and the BEV map is channels-last. Class
+    # defaults keep them off, so eval, inference and state dicts are unchanged.
+    train_bf16_stages: tuple[str, ...] = ()
+    train_channels_last: bool = False
+
+    def _stage(self, stage: str) -> contextlib.AbstractContextManager:
+        on = self.training and stage in self.train_bf16_stages
+        return torch.autocast("cpu", dtype=torch.bfloat16) if on else contextlib.nullcontext()
+
     def bev_features(self, points: Sequence[Tensor]) -> Tensor:
         """Backbone output (B, C_bb, H, W) for a batch of clouds (N_i, 4) (what the head reads)."""
-        return self.backbone(self.encoder(self.voxelizer(points)))
+        if not (self.train_bf16_stages or self.train_channels_last):
+            return self.backbone(self.encoder(self.voxelizer(points)))
+        voxels = self.voxelizer(points)
+        with self._stage("encoder"):
+            bev = self.encoder(voxels).float()
+        if self.training and self.train_channels_last:
+            bev = bev.contiguous(memory_format=torch.channels_last)
+        with self._stage("backbone"):
+            return self.backbone(bev).float()
 
     def forward(self, points: Sequence[Tensor]) -> Any:
         """Raw head output for a batch of clouds, each (N_i, 4) in the LiDAR frame."""
-        return self.head(self.bev_features(points))
+        if "head" not in self.train_bf16_stages:
+            return self.head(self.bev_features(points))
+        with self._stage("head"):
+            out = self.head(self.bev_features(points))
+        return _float_output(out)
 
     def loss(self, points: Sequence[Tensor], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
         return self.head.loss(self(points), gt_boxes, gt_labels)
@@ -91,3 +114,17 @@ def _build_backbone(factory: Callable[..., nn.Module], in_channels: int) -> nn.M
         raise ValueError(f"encoder.out_channels={in_channels} does not match backbone.in_channels={given} "
                          f"(leave backbone.in_channels out: the detector derives it)")
     return factory(**({} if given is not None else {"in_channels": in_channels}))
+
+
+def _float_output(out: Any) -> Any:
+    """A head output (NamedTuple, tuple or tensor) with its tensors cast to float32, so the
+    losses are computed in float32 whatever precision the head ran in."""
+    if isinstance(out, Tensor):
+        return out.float()
+    if isinstance(out, tuple) and hasattr(out, "_fields"):
+        return type(out)(*[_float_output(v) for v in out])
+    if isinstance(out, (tuple, list)):
+        return type(out)(_float_output(v) for v in out)
+    if isinstance(out, dict):
+        return {k: _float_output(v) for k, v in out.items()}
+    return out

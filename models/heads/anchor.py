@@ -98,6 +98,8 @@ class AnchorHead(DenseHead):
         unmatched = torch.tensor([s.unmatched_threshold for s in self.specs])[anchor_spec]
         self.register_buffer("matched", matched.repeat(n_loc), persistent=False)
         self.register_buffer("unmatched", unmatched.repeat(n_loc), persistent=False)
+        # Constant per anchor: cached, not recomputed at every target assignment.
+        self.register_buffer("anchor_footprints", anchor_targets.aligned_footprints(self.anchors), persistent=False)
 
         A = self.num_anchors_per_location
         self.conv_cls = nn.Conv2d(in_channels, A * self.num_class, kernel_size=1)
@@ -145,7 +147,14 @@ class AnchorHead(DenseHead):
     @torch.no_grad()
     def assign_targets(self, gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor],
                        device: torch.device | None = None) -> AnchorTargets:
-        """Assign every frame's anchors (:func:`models.heads.anchor_targets.assign_targets`)."""
+        """Assign every frame's anchors (:func:`models.heads.anchor_targets.assign_targets`;
+        with the nearest-BEV IoU the whole batch at once, same result)."""
+        if self.iou_fn is anchor_targets.nearest_bev_iou:
+            t = anchor_targets.assign_targets_batch(
+                self.anchors, self.anchor_class, self.matched, self.unmatched,
+                [b.to(self.anchors) for b in gt_boxes], [lb.to(self.anchors.device).long() for lb in gt_labels],
+                self.coder, self.anchor_footprints)
+            return AnchorTargets(t.labels, t.reg_targets)
         per_frame = [anchor_targets.assign_targets(self.anchors, self.anchor_class, self.matched, self.unmatched,
                                     b.to(self.anchors), l.to(self.anchors.device).long(), self.coder, self.iou_fn)
                      for b, l in zip(gt_boxes, gt_labels)]

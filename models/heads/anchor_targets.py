@@ -169,3 +169,57 @@ def assign_targets(anchors: Tensor, anchor_class: Tensor, matched: Tensor, unmat
     fg_idx = torch.nonzero(fg, as_tuple=True)[0]
     reg[fg_idx] = coder.encode(gt_boxes[best_gt[fg_idx]], anchors[fg_idx])
     return AnchorTargets(labels, gt_index, reg)
+
+
+def aligned_footprints(boxes: Tensor) -> Tensor:
+    """(..., 7) boxes -> (..., 4) ``x0, y0, x1, y1`` of the nearest axis-aligned footprint
+    (:func:`nearest_bev_iou`'s snapping: |yaw| mod pi under pi/4 keeps (l, w), else swaps)."""
+    rot = limit_period(boxes[..., 6], 0.5, torch.pi).abs()
+    dims = torch.where((rot < torch.pi / 4)[..., None], boxes[..., [3, 4]], boxes[..., [4, 3]])
+    return torch.cat([boxes[..., 0:2] - dims / 2, boxes[..., 0:2] + dims / 2], dim=-1)
+
+
+def assign_targets_batch(anchors: Tensor, anchor_class: Tensor, matched: Tensor, unmatched: Tensor,
+                         gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor], coder: ResidualCoder,
+                         anchor_footprints: Tensor | None = None) -> AnchorTargets:
+    """:func:`assign_targets` with the nearest-BEV IoU for a whole batch in one pass.
+
+    Same rules and the same results as calling :func:`assign_targets` frame by frame (tested),
+    with a fixed number of tensor operations per batch instead of a few dozen per class and
+    frame: the frames' boxes are padded to the largest count, and an IoU between an anchor and
+    a box of another class (or a padding row) is set to -1, which no real IoU (>= 0) loses to.
+
+    Args:
+        anchors: (N, 7); anchor_class: (N,) class index; matched, unmatched: (N,) thresholds.
+        gt_boxes, gt_labels: per frame (M_b, 7) LiDAR boxes and (M_b,) class indices.
+        anchor_footprints: (N, 4) :func:`aligned_footprints` of ``anchors`` (a cache), or None.
+    Returns:
+        :class:`AnchorTargets` with a leading batch axis: labels (B, N), gt_index (B, N) into
+        each frame's own boxes, reg_targets (B, N, code_size).
+    """
+    B, n, dev = len(gt_boxes), anchors.shape[0], anchors.device
+    m = max([int(b.shape[0]) for b in gt_boxes] + [1])
+    gt = anchors.new_zeros((B, m, 7))
+    lab = torch.full((B, m), -1, dtype=torch.long, device=dev)                    # -1: padding
+    for i, (b, lb) in enumerate(zip(gt_boxes, gt_labels)):  # B copies, not per-box work
+        gt[i, : b.shape[0]] = b
+        lab[i, : lb.shape[0]] = lb
+    fa = anchor_footprints if anchor_footprints is not None else aligned_footprints(anchors)   # (N, 4)
+    fg_ = aligned_footprints(gt)                                                              # (B, M, 4)
+    lo = torch.maximum(fa[None, :, None, :2], fg_[:, None, :, :2])
+    hi = torch.minimum(fa[None, :, None, 2:], fg_[:, None, :, 2:])
+    inter = (hi - lo).clamp(min=0).prod(-1)                                                  # (B, N, M)
+    area_a = (fa[:, 2:] - fa[:, :2]).prod(-1)
+    area_b = (fg_[..., 2:] - fg_[..., :2]).prod(-1)
+    iou = inter / (area_a[None, :, None] + area_b[:, None, :] - inter).clamp(min=1e-6)
+    iou = torch.where(anchor_class[None, :, None] == lab[:, None, :], iou, iou.new_tensor(-1.0))
+    best, best_gt = iou.max(dim=2)                                                          # (B, N)
+    gt_best = iou.max(dim=1).values                                                         # (B, M)
+    forced = ((iou == gt_best[:, None, :]) & (gt_best > 0)[:, None, :]).any(dim=2)
+    fg = (best >= matched) | forced
+    labels = torch.where(fg, lab.gather(1, best_gt) + 1, (best < unmatched).long() - 1)  # 0 bg, -1 ignored
+    gt_index = torch.where(fg, best_gt, torch.full_like(best_gt, -1))
+    reg = anchors.new_zeros((B, n, coder.code_size))
+    fb, fn = torch.nonzero(fg, as_tuple=True)
+    reg[fb, fn] = coder.encode(gt[fb, best_gt[fb, fn]], anchors[fn])
+    return AnchorTargets(labels, gt_index, reg)

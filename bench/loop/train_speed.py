@@ -1,0 +1,222 @@
+"""Training throughput: the speed options of the loop and their benchmark.
+
+Options (``train.speed`` in the train config; docs/training_speed.md):
+
+* ``bf16_stages``: detector stages (encoder, backbone, head) whose forward runs under
+  ``torch.autocast("cpu", torch.bfloat16)`` in training (AMX on recent Xeons); autograd runs
+  their backward in the same precision. Weights, optimizer state and losses stay float32.
+* ``channels_last``: the BEV map and the 2D convolutions' weights in channels-last memory
+  format, the layout oneDNN's CPU convolutions run fastest.
+
+Both act on CPU only (CUDA mixed precision is ``train.amp``) and only in training mode; the
+weights are the same tensors, so checkpoints and evaluation do not change.
+
+The benchmark (``python -m bench.profile mode=train``, :func:`benchmark`) times forward +
+backward + optimizer step of each variant on the same pre-loaded batches, interleaving the
+variants round by round (the machine is shared: a ratio taken within a round is what means
+something), and times data loading on its own.
+"""
+from __future__ import annotations
+
+import copy
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Mapping, Sequence
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+
+STAGES = ("encoder", "backbone", "head")
+
+
+@dataclass(frozen=True)
+class SpeedOptions:
+    """The training-speed options of one run (``train.speed``)."""
+
+    bf16_stages: tuple[str, ...] = ()
+    channels_last: bool = False
+
+    @classmethod
+    def from_config(cls, node: Mapping[str, Any] | None, where: str = "train.speed") -> "SpeedOptions":
+        """From a ``train.speed`` node (None or missing: all off); unknown keys or stages are errors."""
+        if node is None:
+            return cls()
+        d = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else dict(node)
+        unknown = sorted(set(d) - {"bf16_stages", "channels_last"})
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {unknown}; valid: bf16_stages, channels_last")
+        stages = tuple(d.get("bf16_stages") or ())
+        bad = sorted(set(stages) - set(STAGES))
+        if bad:
+            raise ValueError(f"{where}.bf16_stages={list(stages)}: unknown stage(s) {bad}; choose from {list(STAGES)}")
+        return cls(bf16_stages=stages, channels_last=bool(d.get("channels_last", False)))
+
+    @property
+    def label(self) -> str:
+        parts = [f"bf16[{'+'.join(self.bf16_stages)}]"] if self.bf16_stages else []
+        parts += ["channels_last"] if self.channels_last else []
+        return ",".join(parts) or "fp32"
+
+
+def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
+    """Set ``options`` on a :class:`models.detector.Detector` (in place) and return what is in
+    effect: on a non-CPU device, or a model without the detector's stages, everything is off."""
+    if not device.startswith("cpu") or not hasattr(model, "train_bf16_stages"):
+        options = SpeedOptions()
+    model.train_bf16_stages = tuple(options.bf16_stages)
+    model.train_channels_last = bool(options.channels_last)
+    if options.channels_last:
+        # 2D convolutions only (the sparse 3D middle of SECOND-lite is not a Conv2d).
+        for m in model.modules():
+            if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+                m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
+    return options
+
+
+# ----------------------------------------------------------------------------- benchmark
+
+@dataclass
+class VariantTimes:
+    """Per-step seconds of one variant, over all rounds."""
+
+    forward: list[float] = field(default_factory=list)
+    backward: list[float] = field(default_factory=list)
+    step: list[float] = field(default_factory=list)
+    total: list[float] = field(default_factory=list)
+    per_round: list[float] = field(default_factory=list)   # median total step time of each round
+
+
+def _timed_step(model: nn.Module, optimizer: torch.optim.Optimizer, batch: Any, t: VariantTimes,
+                grad_clip: float | None) -> None:
+    t0 = time.perf_counter()
+    loss = model.loss(batch.points, batch.boxes, batch.labels)["loss"]
+    t1 = time.perf_counter()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    t2 = time.perf_counter()
+    if grad_clip:
+        nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    optimizer.step()
+    t3 = time.perf_counter()
+    t.forward.append(t1 - t0)
+    t.backward.append(t2 - t1)
+    t.step.append(t3 - t2)
+    t.total.append(t3 - t0)
+
+
+def time_data(dataset: Any, batch_size: int, n_batches: int, seed: int) -> dict[str, Any]:
+    """Seconds to read, augment (GT sampling, flips, ...) and collate ``n_batches`` batches in
+    this process (what one loader worker does); returns the batches and the per-batch times."""
+    from bench.loop import engine
+
+    loader = engine.make_loader(dataset, batch_size, shuffle=True, num_workers=0, seed=seed, epoch=0, drop_last=True)
+    it, batches, times = iter(loader), [], []
+    for _ in range(n_batches):
+        t0 = time.perf_counter()
+        batches.append(next(it))
+        times.append(time.perf_counter() - t0)
+    return {"batches": batches, "seconds": times}
+
+
+def _summary(t: VariantTimes, batch_size: int) -> dict[str, Any]:
+    med = statistics.median(t.total)
+    return {"step_s_median": med, "samples_per_s": batch_size / med,
+            "forward_s_median": statistics.median(t.forward), "backward_s_median": statistics.median(t.backward),
+            "optimizer_s_median": statistics.median(t.step), "steps": len(t.total),
+            "round_medians_s": t.per_round}
+
+
+def benchmark(model: nn.Module, batches: Sequence[Any], variants: Mapping[str, SpeedOptions], *, rounds: int,
+              steps: int, batch_size: int, lr: float = 0.003, grad_clip: float | None = 10.0,
+              warmup: int = 1) -> dict[str, Any]:
+    """Interleaved training-step timing of ``variants`` (the first is the baseline).
+
+    Each variant trains its own copy of ``model`` (same initial weights) with AdamW. A round runs
+    ``steps`` steps of every variant, cycling through ``batches``; the variants' order alternates
+    from round to round. The ratio of a round is baseline median / variant median in that round;
+    the reported ratio is the median over rounds (with min and max).
+    """
+    from bench.loop.engine import build_optimizer
+
+    names = list(variants)
+    runs = {}
+    for name in names:
+        m = copy.deepcopy(model).train()
+        apply(m, variants[name], "cpu")
+        opt, _ = build_optimizer(m, lr=lr, weight_decay=0.01, total_steps=10_000)
+        runs[name] = (m, opt, VariantTimes())
+        for i in range(warmup):  # oneDNN picks kernels on first use: keep that out of the timings
+            _timed_step(m, opt, batches[i % len(batches)], VariantTimes(), grad_clip)
+    k = 0
+    for r in range(rounds):
+        order = names if r % 2 == 0 else names[::-1]
+        for name in order:
+            m, opt, t = runs[name]
+            n0 = len(t.total)
+            for s in range(steps):
+                _timed_step(m, opt, batches[(k + s) % len(batches)], t, grad_clip)
+            t.per_round.append(statistics.median(t.total[n0:]))
+        k += steps
+    base = names[0]
+    out: dict[str, Any] = {"baseline": base, "rounds": rounds, "steps_per_round": steps, "batch_size": batch_size,
+                           "variants": {}}
+    for name in names:
+        t = runs[name][2]
+        ratios = [b / v for b, v in zip(runs[base][2].per_round, t.per_round)]
+        out["variants"][name] = {"options": asdict(variants[name]), **_summary(t, batch_size),
+                                 "speedup_vs_baseline": {"median": statistics.median(ratios), "min": min(ratios),
+                                                         "max": max(ratios), "per_round": ratios}}
+    return out
+
+
+def profile_train(cfg: DictConfig, out_dir: Any) -> dict[str, Any]:
+    """``python -m bench.profile mode=train``: data-loading time and interleaved training-step
+    timing of ``train_bench.variants`` for ``cfg.model`` on ``cfg.dataset``'s train split.
+    Writes ``<out_dir>/train_speed.json`` (atomically) and returns the record."""
+    from pathlib import Path
+
+    from bench.data.default import ensure_dataset
+    from bench.io_atomic import atomic_write_json
+    from bench.loop import engine, metrics, seeding
+
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    b = cfg.train_bench
+    variants = {str(k): SpeedOptions.from_config(v, where=f"train_bench.variants.{k}") for k, v in b.variants.items()}
+    if not variants:
+        raise ValueError("train_bench.variants is empty: name at least one (the first is the baseline)")
+    ensure_dataset(cfg.dataset)
+    seeding.seed_everything(int(cfg.seed))
+    ds = engine.build_dataset(cfg.dataset, cfg.dataset.train_split, cfg.model.point_cloud_range, train=True,
+                              seed=int(cfg.seed))
+    data = time_data(ds, int(b.batch_size), int(b.batches), int(cfg.seed))
+    model = engine.build_detector(cfg.model)
+    res = benchmark(model, data["batches"], variants, rounds=int(b.rounds), steps=int(b.steps),
+                    batch_size=int(b.batch_size))
+    per_sample = statistics.median(data["seconds"]) / int(b.batch_size)
+    record = {"schema_version": metrics.SCHEMA_VERSION, "mode": "train", "model": cfg.model.name,
+              "dataset": cfg.dataset.name, "threads": torch.get_num_threads(), "git": metrics.git_info(),
+              "created_at": metrics.utc_now(),
+              "data": {"seconds_per_batch": data["seconds"], "seconds_per_sample_median": per_sample,
+                       "samples_per_s_one_worker": 1.0 / per_sample,
+                       "points_per_frame_mean": sum(int(p.shape[0]) for bt in data["batches"] for p in bt.points)
+                       / sum(len(bt) for bt in data["batches"])},
+              **res, "config": OmegaConf.to_container(cfg, resolve=True)}
+    atomic_write_json(Path(out_dir) / "train_speed.json", record)
+    return record
+
+
+def format_record(rec: Mapping[str, Any]) -> str:
+    """One line per variant: samples/s, step split and speed-up over the baseline."""
+    lines = [f"{rec['model']} on {rec['dataset']} (batch {rec['batch_size']}, {rec['threads']} threads, "
+             f"{rec['rounds']} rounds x {rec['steps_per_round']} steps interleaved): data loading "
+             f"{rec['data']['seconds_per_sample_median'] * 1e3:.1f} ms/sample in one process"]
+    for name, v in rec["variants"].items():
+        s = v["speedup_vs_baseline"]
+        lines.append(f"  {name:>12}: {v['samples_per_s']:.2f} samples/s (step {v['step_s_median'] * 1e3:.0f} ms: "
+                     f"fwd {v['forward_s_median'] * 1e3:.0f}, bwd {v['backward_s_median'] * 1e3:.0f}, "
+                     f"opt {v['optimizer_s_median'] * 1e3:.0f}); x{s['median']:.2f} "
+                     f"[{s['min']:.2f}-{s['max']:.2f}] vs {rec['baseline']}")
+    return "\n".join(lines)

@@ -1,0 +1,116 @@
+"""Training-speed pieces: batched anchor assignment (same targets as frame by frame), the
+``train.speed`` options (CPU bf16 autocast, channels-last) and the interleaved benchmark."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from bench.loop import train_speed as T
+from models.heads.anchor_targets import assign_targets, assign_targets_batch, nearest_bev_iou
+from tests.test_anchor_head import GRID, RANGE, make_head, random_boxes
+
+
+def _per_frame(head, boxes, labels):
+    out = [assign_targets(head.anchors, head.anchor_class, head.matched, head.unmatched, b, lb, head.coder,
+                          nearest_bev_iou) for b, lb in zip(boxes, labels)]
+    return [torch.stack([getattr(t, k) for t in out]) for k in ("labels", "gt_index", "reg_targets")]
+
+
+@pytest.mark.parametrize("counts", [[7, 0, 3, 12], [1], [0, 0], [5, 5]])
+def test_batched_assignment_equals_frame_by_frame(counts):
+    head = make_head()
+    gen = torch.Generator().manual_seed(sum(counts) + len(counts))
+    frames = [random_boxes(n, gen) for n in counts]
+    # A box that duplicates another (ties for the best anchor) and one of a class without anchors.
+    if counts[0] >= 2:
+        frames[0][0][1] = frames[0][0][0]
+        frames[0][1][1] = frames[0][1][0]
+    boxes, labels = [f[0] for f in frames], [f[1] for f in frames]
+    got = assign_targets_batch(head.anchors, head.anchor_class, head.matched, head.unmatched, boxes, labels,
+                               head.coder, head.anchor_footprints)
+    want = _per_frame(head, boxes, labels)
+    assert torch.equal(got.labels, want[0])
+    assert torch.equal(got.gt_index, want[1])
+    torch.testing.assert_close(got.reg_targets, want[2], rtol=0, atol=1e-6)
+    assert (got.labels > 0).sum() >= sum(counts)  # every box has a (forced) positive anchor
+
+
+def test_head_uses_the_batched_assignment_with_the_same_loss():
+    head = make_head()
+    gen = torch.Generator().manual_seed(3)
+    frames = [random_boxes(n, gen) for n in (4, 9)]
+    boxes, labels = [f[0] for f in frames], [f[1] for f in frames]
+    x = torch.randn(2, 8, GRID.height, GRID.width, generator=gen)
+    out = head(x)
+    fast = head.loss(out, boxes, labels)
+    head.iou_fn = lambda a, b: nearest_bev_iou(a, b)  # not the function itself: the per-frame path
+    slow = head.loss(out, boxes, labels)
+    for k in ("loss_cls", "loss_loc", "loss_dir", "num_pos"):
+        torch.testing.assert_close(fast[k], slow[k], rtol=1e-6, atol=1e-7)
+
+
+def test_options_from_config_reject_bad_keys():
+    assert T.SpeedOptions.from_config(None) == T.SpeedOptions()
+    o = T.SpeedOptions.from_config({"bf16_stages": ["backbone"], "channels_last": True})
+    assert o.label == "bf16[backbone],channels_last"
+    with pytest.raises(ValueError, match=r"train.speed.bf16_stages.*unknown stage\(s\) \['neck'\]"):
+        T.SpeedOptions.from_config({"bf16_stages": ["neck"]})
+    with pytest.raises(ValueError, match=r"train.speed: unknown key\(s\) \['bf16'\]"):
+        T.SpeedOptions.from_config({"bf16": True})
+
+
+@pytest.fixture(scope="module")
+def tiny_detector():
+    from models.build import compose_model, build_detector
+
+    cfg = compose_model("pointpillars_cpu", [f"model.point_cloud_range=[0,{RANGE[1]},-3,{RANGE[3]},{RANGE[4]},1]"])
+    torch.manual_seed(0)
+    return build_detector(cfg)
+
+
+def _cloud(gen: torch.Generator, n: int = 3000) -> torch.Tensor:
+    lo, hi = torch.tensor([0.0, RANGE[1], -2.5, 0.0]), torch.tensor([RANGE[3], RANGE[4], 0.5, 1.0])
+    return lo + (hi - lo) * torch.rand(n, 4, generator=gen)
+
+
+def test_speed_options_train_in_bf16_and_leave_eval_alone(tiny_detector):
+    import copy
+
+    gen = torch.Generator().manual_seed(1)
+    pts = [_cloud(gen), _cloud(gen)]
+    boxes, labels = zip(*[random_boxes(3, gen) for _ in pts])
+    plain, fast = copy.deepcopy(tiny_detector).train(), copy.deepcopy(tiny_detector).train()
+    eff = T.apply(fast, T.SpeedOptions(("backbone",), channels_last=True), "cpu")
+    assert eff.bf16_stages == ("backbone",)
+    seen = {}
+    fast.backbone.register_forward_hook(lambda m, i, o: seen.update(dtype=o.dtype, cl=i[0].is_contiguous(
+        memory_format=torch.channels_last)))
+    lf, lp = fast.loss(pts, boxes, labels), plain.loss(pts, boxes, labels)
+    assert seen == {"dtype": torch.bfloat16, "cl": True}
+    assert lf["loss"].dtype == torch.float32 and math.isfinite(float(lf["loss"].detach()))
+    # bf16 rounds (8-bit mantissa), so the losses differ a little, never by much.
+    assert abs(float(lf["loss"]) - float(lp["loss"])) < 0.05 * float(lp["loss"])
+    lf["loss"].backward()
+    assert all(p.grad is None or p.grad.dtype == torch.float32 for p in fast.parameters())
+    fast.eval(), plain.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(fast(pts).cls, plain(pts).cls)  # eval: float32, unchanged
+    assert T.apply(copy.deepcopy(tiny_detector), T.SpeedOptions(("backbone",)), "cuda") == T.SpeedOptions()
+
+
+def test_benchmark_interleaves_and_reports_ratios(tiny_detector):
+    from bench.data.types import Batch
+
+    gen = torch.Generator().manual_seed(2)
+    batch = Batch(points=[_cloud(gen)], boxes=[random_boxes(2, gen)[0]], labels=[torch.tensor([0, 1])],
+                  frame_ids=["0"])
+    r = T.benchmark(tiny_detector, [batch], {"base": T.SpeedOptions(), "bf16": T.SpeedOptions(("backbone",))},
+                    rounds=2, steps=1, batch_size=1, warmup=0)
+    assert r["baseline"] == "base" and set(r["variants"]) == {"base", "bf16"}
+    v = r["variants"]["bf16"]
+    assert len(v["round_medians_s"]) == 2 and v["steps"] == 2 and v["samples_per_s"] > 0
+    assert r["variants"]["base"]["speedup_vs_baseline"]["median"] == 1.0
+    assert v["speedup_vs_baseline"]["per_round"] == [b / x for b, x in zip(
+        r["variants"]["base"]["round_medians_s"], v["round_medians_s"])]
