@@ -1,5 +1,8 @@
 """``python -m bench.profile model=NAME [checkpoint=PATH] [points=FILE.bin] [device=cpu|cuda] [precision=fp32|bf16]``
 
+``python -m bench.profile mode=train model=NAME [dataset=...]``: training throughput of the
+``train_bench.variants`` (:mod:`bench.loop.train_speed`), written to ``train_speed.json``.
+
 A thin wrapper over :func:`bench.loop.profiling.profile` (also :func:`bench.api.profile`):
 memory and speed of a detector without training. Writes
 ``<results_dir>/profile/<run_name>/profile.json``; the schema is in :mod:`bench.loop.profiling`.
@@ -23,6 +26,14 @@ register_resolvers()
 @hydra.main(version_base="1.3", config_path="configs", config_name="profile")
 def main(cfg: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
+    if cfg.mode == "train":
+        from bench.loop.train_speed import format_record, profile_train
+
+        rec = profile_train(cfg, out_dir)
+        print(format_record(rec) + f"\n-> {out_dir / 'train_speed.json'}")
+        return
+    if cfg.mode != "infer":
+        raise ValueError(f"mode={cfg.mode!r}: valid choices are infer, train")
     rec = profile(cfg, out_dir)
     s = rec["speed"]
     stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stages_ms"].items())

@@ -45,7 +45,7 @@ def test_head_uses_the_batched_assignment_with_the_same_loss():
     x = torch.randn(2, 8, GRID.height, GRID.width, generator=gen)
     out = head(x)
     fast = head.loss(out, boxes, labels)
-    head.iou_fn = lambda a, b: nearest_bev_iou(a, b)  # not the function itself: the per-frame path
+    head.batch_targets = False  # the per-frame path
     slow = head.loss(out, boxes, labels)
     for k in ("loss_cls", "loss_loc", "loss_dir", "num_pos"):
         torch.testing.assert_close(fast[k], slow[k], rtol=1e-6, atol=1e-7)
@@ -91,7 +91,7 @@ def test_speed_options_train_in_bf16_and_leave_eval_alone(tiny_detector):
     assert seen == {"dtype": torch.bfloat16, "cl": True}
     assert lf["loss"].dtype == torch.float32 and math.isfinite(float(lf["loss"].detach()))
     # bf16 rounds (8-bit mantissa), so the losses differ a little, never by much.
-    assert abs(float(lf["loss"]) - float(lp["loss"])) < 0.05 * float(lp["loss"])
+    assert abs(float(lf["loss"].detach()) - float(lp["loss"])) < 0.05 * float(lp["loss"])
     lf["loss"].backward()
     assert all(p.grad is None or p.grad.dtype == torch.float32 for p in fast.parameters())
     fast.eval(), plain.eval()

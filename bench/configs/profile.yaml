@@ -3,8 +3,11 @@
 defaults:
   - _self_
   - model: pointpillars_cpu
+  - dataset: synth            # mode=train reads its train split (generated on first use)
 
+mode: infer               # infer: inference memory and speed; train: training throughput (train_bench)
 seed: 0
+data_dir: data            # mode=train: where generated datasets are cached
 device: auto              # cpu | cuda | cuda:N | auto
 precision: fp32           # fp32 | bf16 (models.inference.InferenceDetector)
 bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in bf16
@@ -18,6 +21,18 @@ synthetic:
 warmup: 10
 iterations: 50
 threads: null             # torch intra-op threads; null = torch's default
+# mode=train (bench.loop.train_speed; docs/training_speed.md): forward + backward + optimizer step
+# of each variant on the same batches, interleaved round by round; data loading timed apart.
+train_bench:
+  batch_size: 4
+  batches: 4              # distinct batches, read and augmented once (their time is the data figure)
+  rounds: 6               # each round runs every variant `steps` steps; order alternates per round
+  steps: 2
+  variants:               # name: train.speed options; the first is the baseline
+    before: {batch_targets: false}
+    targets: {}
+    bf16: {bf16_stages: [backbone]}
+    fast: {bf16_stages: [backbone], channels_last: true}
 results_dir: results
 run_name: profile_${model.name}_${device_kind:${device}}_${precision}${run_suffix:${hydra:job.override_dirname}}
 
@@ -34,4 +49,4 @@ hydra:
       override_dirname:
         kv_sep: "="
         item_sep: ","
-        exclude_keys: [model, device, precision, results_dir, run_name, checkpoint, points, seed, warmup, iterations, threads, synthetic.frames]
+        exclude_keys: [model, dataset, data_dir, device, precision, results_dir, run_name, checkpoint, points, seed, warmup, iterations, threads, synthetic.frames]

@@ -171,6 +171,7 @@ class EpochResult:
     seconds: float = 0.0     # of this call
     frames: int = 0          # of this call
     sums: dict[str, float] = field(default_factory=dict)   # loss-term sums over batches 0..done-1
+    data_wait_s: float = 0.0  # of ``seconds``, waiting for the loader (and moving batches to the device)
 
 
 def _autocast(device: str, amp: bool, dtype: torch.dtype) -> contextlib.AbstractContextManager:
@@ -213,8 +214,10 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
                dynamic_ncols=True, leave=False)
     stopped = False
     batches = iter(loader)
+    wait = 0.0
     try:
         while done < num_batches:
+            tw = time.perf_counter()
             try:
                 batch = next(batches)
             except StopIteration:
@@ -229,6 +232,7 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
                     break
                 raise
             batch = batch.to(device)
+            wait += time.perf_counter() - tw
             with _autocast(device, amp, amp_dtype):
                 losses = loss_fn(batch.points, batch.boxes, batch.labels)
             loss = losses["loss"]
@@ -257,7 +261,7 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
     n = max(1, done)
     return EpochResult(mean_loss=sums.get("loss", float("nan")) / n, batches_done=done, step=step, stopped=stopped,
                        parts={k: v / n for k, v in sums.items()}, seconds=time.perf_counter() - t0, frames=frames,
-                       sums=sums)
+                       sums=sums, data_wait_s=wait)
 
 
 def _backward_step(loss: Tensor, model: nn.Module, optimizer: torch.optim.Optimizer,

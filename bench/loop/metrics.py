@@ -20,7 +20,10 @@ half-written file and a killed run is visibly not completed. Top-level keys::
     config          the fully resolved Hydra config
     train           {"epochs", "iterations", "batch_size", "iters_per_epoch", "loss_history"
                      (mean loss per epoch), "final_loss", "time_s", "resumed_from" (null or
-                     {"epoch", "batch", "step"}), "skipped_frames"}
+                     {"epoch", "batch", "step"}), "skipped_frames", "speed" (the train.speed
+                     options in effect), "samples_per_s" (frames per second of the training steps,
+                     data wait included), "compute_samples_per_s" (forward + backward + step
+                     alone), "data_wait_s", "data_wait_fraction", "samples_timed"}
     ap              the evaluation's JSON (bench.eval.kitti_ap.evaluate) over the val split:
                     {class: {"bbox"|"aos"|"bev"|"3d": {"R11"|"R40": {"easy"|"moderate"|"hard": %}}}},
                     null where a class has no ground truth; its bootstrap 95 % intervals as

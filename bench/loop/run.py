@@ -37,7 +37,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from bench import distributed as D
 from bench.loop import checkpoint as ckpt
-from bench.loop import engine, metrics, seeding
+from bench.loop import engine, metrics, seeding, train_speed
 from bench.loop.config import config_group_key, group_label
 from bench.loop.curve import LearningCurve, cpu_seconds, make_point
 from bench.loop.curve import Settings as CurveSettings
@@ -103,6 +103,7 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
     lc = curve if curve is not None else LearningCurve(CurveSettings.from_config(cfg))
     cap = lc.settings.max_epochs
     local_batch = per_rank_batch(int(t.batch_size), ctx)
+    speed = train_speed.apply(model, train_speed.SpeedOptions.from_config(t.get("speed")), device)
     loss_fn = D.wrap_ddp(model, ctx)
     per_epoch = engine.batches_per_epoch(len(train_ds), t.batch_size, t.drop_last, t.max_batches_per_epoch)
     if per_epoch < 1:
@@ -190,6 +191,7 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
             at_plateau = lc.verdict().reached is True
         at_plateau = D.broadcast_flag(at_plateau, ctx)
     epochs_done = pos.epoch
+    thru = train_speed.Throughput()
     for epoch in range(pos.epoch, cap):
         if at_plateau:
             break
@@ -206,6 +208,7 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
             sums=resume_sums if start_batch else None, loss_fn=loss_fn,
             desc=f"epoch {epoch + 1}/{cap}")
         step = res.step
+        thru.add(res.frames * ctx.world_size, res.seconds, res.data_wait_s)
         lc.clock.train_wall_s += time.perf_counter() - wall0
         lc.clock.train_cpu_s += D.mean_over_ranks({"cpu": cpu_seconds() - cpu0}, ctx)["cpu"] * ctx.world_size
         if ctx.distributed:  # the global batch's loss (rank 0 alone saw half of it)
@@ -236,7 +239,7 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
             "sync_bn": bool(ctx.distributed and cfg.dist.sync_bn),
             "loss_history": history, "final_loss": history[-1] if history else None,
             "time_s": time.perf_counter() - t_start, "resumed_from": resumed_from,
-            "skipped_frames": skipped}
+            "skipped_frames": skipped, "speed": speed.as_dict(), **thru.as_dict()}
 
 
 def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = (),

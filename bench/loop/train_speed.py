@@ -7,6 +7,9 @@ Options (``train.speed`` in the train config; docs/training_speed.md):
   their backward in the same precision. Weights, optimizer state and losses stay float32.
 * ``channels_last``: the BEV map and the 2D convolutions' weights in channels-last memory
   format, the layout oneDNN's CPU convolutions run fastest.
+* ``batch_targets`` (default true, any device): the anchor head assigns the targets of a whole
+  batch in one pass (:func:`models.heads.anchor_targets.assign_targets_batch`, the same
+  targets); false assigns them frame by frame and class by class, as the loop did before.
 
 Both act on CPU only (CUDA mixed precision is ``train.amp``) and only in training mode; the
 weights are the same tensors, so checkpoints and evaluation do not change.
@@ -37,6 +40,7 @@ class SpeedOptions:
 
     bf16_stages: tuple[str, ...] = ()
     channels_last: bool = False
+    batch_targets: bool = True
 
     @classmethod
     def from_config(cls, node: Mapping[str, Any] | None, where: str = "train.speed") -> "SpeedOptions":
@@ -44,27 +48,37 @@ class SpeedOptions:
         if node is None:
             return cls()
         d = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else dict(node)
-        unknown = sorted(set(d) - {"bf16_stages", "channels_last"})
+        unknown = sorted(set(d) - {"bf16_stages", "channels_last", "batch_targets"})
         if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; valid: bf16_stages, channels_last")
+            raise ValueError(f"{where}: unknown key(s) {unknown}; valid: bf16_stages, channels_last, batch_targets")
         stages = tuple(d.get("bf16_stages") or ())
         bad = sorted(set(stages) - set(STAGES))
         if bad:
             raise ValueError(f"{where}.bf16_stages={list(stages)}: unknown stage(s) {bad}; choose from {list(STAGES)}")
-        return cls(bf16_stages=stages, channels_last=bool(d.get("channels_last", False)))
+        return cls(bf16_stages=stages, channels_last=bool(d.get("channels_last", False)),
+                   batch_targets=bool(d.get("batch_targets", True)))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"bf16_stages": list(self.bf16_stages), "channels_last": self.channels_last,
+                "batch_targets": self.batch_targets}
 
     @property
     def label(self) -> str:
         parts = [f"bf16[{'+'.join(self.bf16_stages)}]"] if self.bf16_stages else []
         parts += ["channels_last"] if self.channels_last else []
+        parts += [] if self.batch_targets else ["per_frame_targets"]
         return ",".join(parts) or "fp32"
 
 
 def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
     """Set ``options`` on a :class:`models.detector.Detector` (in place) and return what is in
-    effect: on a non-CPU device, or a model without the detector's stages, everything is off."""
+    effect: on a non-CPU device, or a model without the detector's stages, bf16 and channels-last
+    are off."""
+    head = getattr(model, "head", None)
+    if hasattr(head, "batch_targets"):
+        head.batch_targets = bool(options.batch_targets)
     if not device.startswith("cpu") or not hasattr(model, "train_bf16_stages"):
-        options = SpeedOptions()
+        options = SpeedOptions(batch_targets=options.batch_targets)
     model.train_bf16_stages = tuple(options.bf16_stages)
     model.train_channels_last = bool(options.channels_last)
     if options.channels_last:
@@ -73,6 +87,30 @@ def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
             if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
                 m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
     return options
+
+
+@dataclass
+class Throughput:
+    """Training throughput of the epochs this process ran (metrics.json ``train`` block)."""
+
+    frames: int = 0
+    seconds: float = 0.0
+    data_wait_s: float = 0.0
+
+    def add(self, frames: int, seconds: float, data_wait_s: float) -> None:
+        self.frames += int(frames)
+        self.seconds += float(seconds)
+        self.data_wait_s += float(data_wait_s)
+
+    def as_dict(self) -> dict[str, Any]:
+        """``samples_per_s``: frames trained per wall second of the training steps (data wait
+        included); ``compute_samples_per_s``: per second of forward + backward + step alone."""
+        compute = self.seconds - self.data_wait_s
+        return {"samples_per_s": self.frames / self.seconds if self.seconds > 0 else None,
+                "compute_samples_per_s": self.frames / compute if compute > 0 else None,
+                "data_wait_s": self.data_wait_s,
+                "data_wait_fraction": self.data_wait_s / self.seconds if self.seconds > 0 else None,
+                "samples_timed": self.frames}
 
 
 # ----------------------------------------------------------------------------- benchmark
@@ -113,10 +151,15 @@ def time_data(dataset: Any, batch_size: int, n_batches: int, seed: int) -> dict[
 
     loader = engine.make_loader(dataset, batch_size, shuffle=True, num_workers=0, seed=seed, epoch=0, drop_last=True)
     it, batches, times = iter(loader), [], []
-    for _ in range(n_batches):
-        t0 = time.perf_counter()
-        batches.append(next(it))
-        times.append(time.perf_counter() - t0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as in a DataLoader worker
+    try:
+        for _ in range(n_batches):
+            t0 = time.perf_counter()
+            batches.append(next(it))
+            times.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
     return {"batches": batches, "seconds": times}
 
 

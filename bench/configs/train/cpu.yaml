@@ -23,6 +23,12 @@ train:
   amp: true                     # mixed precision on CUDA only (ignored on CPU)
   amp_dtype: float16            # float16 (with a GradScaler) | bfloat16
   keep_checkpoints: 2
+  # CPU training speed (bench.loop.train_speed, docs/training_speed.md): bf16 autocast (AMX) for
+  # these stages, channels-last 2D convolutions, the anchor targets of a batch in one pass.
+  speed:
+    bf16_stages: [backbone]
+    channels_last: true
+    batch_targets: true
   # Stop at a plateau of the learning curve (needs eval.every; docs/learning_curves.md): when the
   # last `patience` evaluations of eval.metric are no better than the earlier best by more than its
   # bootstrap 95 % half-width (or plateau_min_delta AP points, the larger), or at max_epochs.
