@@ -78,25 +78,25 @@ class Detector(nn.Module):
         on = self.training and stage in self.train_bf16_stages
         return torch.autocast("cpu", dtype=torch.bfloat16) if on else contextlib.nullcontext()
 
+    def _run(self, stage: str, module: nn.Module, x: Any) -> Any:
+        """``module(x)``, under bf16 autocast when ``stage`` is set so; its output back in float32."""
+        if not (self.training and stage in self.train_bf16_stages):
+            return module(x)
+        with self._stage(stage):
+            return _float_output(module(x))
+
     def bev_features(self, points: Sequence[Tensor]) -> Tensor:
         """Backbone output (B, C_bb, H, W) for a batch of clouds (N_i, 4) (what the head reads)."""
         if not (self.train_bf16_stages or self.train_channels_last):
             return self.backbone(self.encoder(self.voxelizer(points)))
-        voxels = self.voxelizer(points)
-        with self._stage("encoder"):
-            bev = self.encoder(voxels).float()
+        bev = self._run("encoder", self.encoder, self.voxelizer(points))
         if self.training and self.train_channels_last:
             bev = bev.contiguous(memory_format=torch.channels_last)
-        with self._stage("backbone"):
-            return self.backbone(bev).float()
+        return self._run("backbone", self.backbone, bev)
 
     def forward(self, points: Sequence[Tensor]) -> Any:
         """Raw head output for a batch of clouds, each (N_i, 4) in the LiDAR frame."""
-        if "head" not in self.train_bf16_stages:
-            return self.head(self.bev_features(points))
-        with self._stage("head"):
-            out = self.head(self.bev_features(points))
-        return _float_output(out)
+        return self._run("head", self.head, self.bev_features(points))
 
     def loss(self, points: Sequence[Tensor], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
         return self.head.loss(self(points), gt_boxes, gt_labels)

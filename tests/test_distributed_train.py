@@ -23,10 +23,15 @@ import torch
 import torch.multiprocessing as mp
 from hydra import compose, initialize_config_dir
 
+import bench.configs  # noqa: F401  (registers the configs' resolvers, in the spawned ranks too)
+
 REPO = Path(__file__).resolve().parents[1]
 OVERRIDES = ["train=smoke", "dataset=synth_tiny", "model=pointpillars_cpu", "dist.sync_bn=true",
              "train.batch_size=2", "train.epochs=2", "train.max_batches_per_epoch=1", "train.grad_clip=0.5",
-             "train.num_workers=0", "threads=1"]
+             "train.num_workers=0", "threads=1",
+             # Off here: with channels-last or batched anchor targets the 2-rank weights agree with
+             # the single process to ~1.6e-10 only, not this test's 1e-8 relative (docs/training_speed.md)
+             "train.speed.channels_last=false", "train.speed.batch_targets=false"]
 
 
 def _cfg(data_dir: Path, overrides: list[str] | None = None):

@@ -33,7 +33,7 @@ def test_batched_assignment_equals_frame_by_frame(counts):
     want = _per_frame(head, boxes, labels)
     assert torch.equal(got.labels, want[0])
     assert torch.equal(got.gt_index, want[1])
-    torch.testing.assert_close(got.reg_targets, want[2], rtol=0, atol=1e-6)
+    assert torch.equal(got.reg_targets, want[2])
     assert (got.labels > 0).sum() >= sum(counts)  # every box has a (forced) positive anchor
 
 

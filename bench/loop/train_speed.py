@@ -12,7 +12,8 @@ Options (``train.speed`` in the train config; docs/training_speed.md):
   targets); false assigns them frame by frame and class by class, as the loop did before.
 
 Both act on CPU only (CUDA mixed precision is ``train.amp``) and only in training mode; the
-weights are the same tensors, so checkpoints and evaluation do not change.
+weights are the same tensors, so checkpoints and evaluation do not change. bf16 applies to a
+float32 model only (a float64 one keeps its precision).
 
 The benchmark (``python -m bench.profile mode=train``, :func:`benchmark`) times forward +
 backward + optimizer step of each variant on the same pre-loaded batches, interleaving the
@@ -79,6 +80,10 @@ def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
         head.batch_targets = bool(options.batch_targets)
     if not device.startswith("cpu") or not hasattr(model, "train_bf16_stages"):
         options = SpeedOptions(batch_targets=options.batch_targets)
+    elif any(p.is_floating_point() and p.dtype != torch.float32 for p in model.parameters()):
+        # CPU autocast lowers float32 ops only: a float64 model (the DDP equivalence test's)
+        # keeps its precision.
+        options = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
     model.train_bf16_stages = tuple(options.bf16_stages)
     model.train_channels_last = bool(options.channels_last)
     if options.channels_last:

@@ -220,6 +220,10 @@ def assign_targets_batch(anchors: Tensor, anchor_class: Tensor, matched: Tensor,
     labels = torch.where(fg, lab.gather(1, best_gt) + 1, (best < unmatched).long() - 1)  # 0 bg, -1 ignored
     gt_index = torch.where(fg, best_gt, torch.full_like(best_gt, -1))
     reg = anchors.new_zeros((B, n, coder.code_size))
-    fb, fn = torch.nonzero(fg, as_tuple=True)
-    reg[fb, fn] = coder.encode(gt[fb, best_gt[fb, fn]], anchors[fn])
+    for i in range(B):
+        # Encoded frame by frame: the residuals then equal assign_targets' to the last bit (a
+        # transcendental's SIMD and scalar paths may differ in the last place, so the position of
+        # a value in the vector matters), and a batch split over DDP ranks gives the same result.
+        fn = torch.nonzero(fg[i], as_tuple=True)[0]
+        reg[i, fn] = coder.encode(gt[i, best_gt[i, fn]], anchors[fn])
     return AnchorTargets(labels, gt_index, reg)
