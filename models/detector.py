@@ -13,8 +13,7 @@ from typing import Any, Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from models.heads.base import DenseHead
-from models.types import BEVGrid, Detections, FramePredictions, Voxels
+from models.types import BEVGrid, FramePredictions
 
 
 class Detector(nn.Module):

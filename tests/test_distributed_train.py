@@ -68,8 +68,8 @@ def _train(cfg, ckpt_dir: Path, ctx=None) -> dict[str, torch.Tensor]:
 def _train64(cfg, ckpt_dir: Path, ctx=None) -> dict[str, torch.Tensor]:
     from bench import distributed as D
     from bench.loop import engine, seeding
-    from bench.loop.signals import StopRequest
     from bench.loop.run import fit
+    from bench.loop.signals import StopRequest
 
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)

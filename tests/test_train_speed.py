@@ -63,7 +63,7 @@ def test_options_from_config_reject_bad_keys():
 
 @pytest.fixture(scope="module")
 def tiny_detector():
-    from models.build import compose_model, build_detector
+    from models.build import build_detector, compose_model
 
     cfg = compose_model("pointpillars_cpu", [f"model.point_cloud_range=[0,{RANGE[1]},-3,{RANGE[3]},{RANGE[4]},1]"])
     torch.manual_seed(0)
