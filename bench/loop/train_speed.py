@@ -35,7 +35,7 @@ from torch import nn
 
 from bench.data.default import ensure_dataset
 from bench.io_atomic import atomic_write_json
-from bench.loop import engine
+from bench.loop import engine, metrics, seeding
 from bench.loop.engine import build_optimizer
 
 STAGES = ("encoder", "backbone", "head")
@@ -225,8 +225,6 @@ def profile_train(cfg: DictConfig, out_dir: Any) -> dict[str, Any]:
     """``python -m bench.profile mode=train``: data-loading time and interleaved training-step
     timing of ``train_bench.variants`` for ``cfg.model`` on ``cfg.dataset``'s train split.
     Writes ``<out_dir>/train_speed.json`` (atomically) and returns the record."""
-    from bench.loop import engine, metrics, seeding
-
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     b = cfg.train_bench
