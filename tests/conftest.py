@@ -7,6 +7,10 @@ asks for one of these fixtures and is skipped, with the path it looked at, where
 """
 from __future__ import annotations
 
+import functools
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -44,3 +48,21 @@ def kitti_points(kitti_frame_file: Path) -> torch.Tensor:
     """Frame 000134's points, (N, 4) float32 x, y, z, reflectance; a fresh tensor for each test,
     so a test that changes it in place cannot change another's input."""
     return torch.from_numpy(np.fromfile(kitti_frame_file, dtype=np.float32).reshape(-1, 4))
+
+
+def in_fresh_process(test):
+    """Run ``test`` in a new pytest process. For tests that load OpenVINO into the process:
+    after a long session of torch (and spconv) work in one process it crashed with a segfault
+    there (seen in the full suite, never when its file ran alone)."""
+    @functools.wraps(test)
+    def wrapper(*args, **kwargs):
+        if os.environ.get("BENCH_TEST_CHILD") == "1":
+            return test(*args, **kwargs)
+        node = os.environ["PYTEST_CURRENT_TEST"].rsplit(" ", 1)[0]
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", node],
+                              env={**os.environ, "BENCH_TEST_CHILD": "1"}, cwd=REPO, capture_output=True,
+                              text=True, timeout=600)
+        if "1 skipped" in proc.stdout and proc.returncode == 0:
+            pytest.skip(proc.stdout.strip().splitlines()[-1])
+        assert proc.returncode == 0 and "1 passed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-2000:]
+    return wrapper

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import in_fresh_process
 
 from models.build import build_detector, compose_model
 
@@ -72,6 +73,7 @@ def test_exported_graphs_equal_torch_on_the_real_frame(name: str, tmp_path: Path
 
 @needs_ort
 @pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+@in_fresh_process
 def test_runtime_predictions_match_torch(runtime: str, tmp_path: Path) -> None:
     if runtime == "openvino" and not HAS_OV:
         pytest.skip("openvino not installed (pip install 'lidar-bench[openvino]')")
@@ -167,6 +169,7 @@ def test_auto_runtime_is_openvino_on_the_cpu_when_installed() -> None:
 
 
 @needs_ort
+@in_fresh_process
 def test_openvino_bf16_keeps_the_stages_outside_bf16_stages_in_fp32(tmp_path: Path) -> None:
     if not HAS_OV:
         pytest.skip("openvino not installed (pip install 'lidar-bench[openvino]')")
