@@ -6,7 +6,7 @@ Both runs are in float64. In float32 the two runs sum the same terms in differen
 statistics over one frame per rank, then all-reduced; DDP's averaged gradient buckets), and this
 network at initialisation amplifies that rounding: its backbone and PFN gradients differ by
 1-5 % between the two summation orders (what this test measured when it ran in float32),
-while in float64 the same comparison meets the 1e-8 / 1e-9 tolerances below. Float64 therefore
+while in float64 the same comparison meets the tolerances below (1e-8 of each tensor's scale). Float64 therefore
 tests what the test is for - that the distributed algorithm (sampler split, per-frame
 augmentation and point shuffle, synchronised BN forward and backward, DDP's gradient averaging,
 clipping, AdamW, one-cycle) is the single-process one - without float32 noise hiding a real bug.
@@ -171,8 +171,13 @@ def test_two_gloo_processes_train_the_same_weights_as_one(runs, data_dir: Path) 
             (n, float((m2[n] - m1[n]).abs().max()), float(m1[n].abs().max()))
     for name, w in ref["state"].items():
         v = got[0]["state"][name]
-        assert torch.equal(v, w) if not w.is_floating_point() else torch.allclose(v, w, rtol=1e-9, atol=1e-10), \
-            (name, float((v - w).abs().max()))
+        # The absolute floor is 1e-8 of the tensor's scale, as the gradient check's: AdamW moves an
+        # element with a near-zero gradient by up to lr whatever its gradient's size, so a fixed
+        # 1e-10 floor failed (by 1.4e-10, 3e-9 of the tensor's scale) on a small conv weight once
+        # the synthetic data changed.
+        scale = float(w.abs().max()) if w.is_floating_point() and w.numel() else 0.0
+        assert torch.equal(v, w) if not w.is_floating_point() else torch.allclose(v, w, rtol=1e-9, atol=1e-8 * scale), \
+            (name, float((v - w).abs().max()), scale)
 
 
 def test_training_changed_the_weights(data_dir: Path, tmp_path: Path) -> None:

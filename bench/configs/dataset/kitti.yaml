@@ -7,6 +7,7 @@ defaults:
 
 name: kitti
 root: ${data_dir}/kitti
+cache_root: null   # never generated
 generate: null
 velodyne_dir: velodyne   # or velodyne_reduced (points in the camera's field of view)
 gt_sampling:
