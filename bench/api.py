@@ -33,6 +33,7 @@ from bench.loop.config import register_resolvers
 from bench.loop.evaluate import evaluate_detector
 from bench.loop.profiling import profile as profile_detector
 from bench.loop.run import train_and_evaluate
+from bench.loop.train_speed import profile_train
 from models.build import build_detector
 from models.inference import DEFAULT_BF16_STAGES
 
@@ -220,8 +221,13 @@ def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir
 
 
 def profile(cfg: Config = (), out_dir: str | Path | None = None) -> dict[str, Any]:
-    """Memory and speed of a detector without training, as ``python -m bench.profile``; writes
-    ``profile.json`` into ``out_dir`` (default ``<results_dir>/profile/<run_name>``)."""
+    """Memory and speed of a detector, as ``python -m bench.profile``: ``mode=infer`` writes
+    ``profile.json``, ``mode=train`` (training throughput, :mod:`bench.loop.train_speed`)
+    ``train_speed.json``, into ``out_dir`` (default ``<results_dir>/profile/<run_name>``)."""
     cfg, _ = _config(cfg, "profile")
     out = Path(out_dir) if out_dir is not None else Path(cfg.results_dir) / "profile" / str(cfg.run_name)
+    if cfg.mode == "train":
+        return profile_train(cfg, out)
+    if cfg.mode != "infer":
+        raise ValueError(f"mode={cfg.mode!r}: valid choices are infer, train")
     return profile_detector(cfg, out)

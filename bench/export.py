@@ -22,10 +22,11 @@ from bench.configs import CONFIG_DIR
 from bench.deploy.export import export_detector
 from bench.deploy.runtimes import compare_with_onnxruntime
 from bench.io_atomic import atomic_write_json
-from bench.loop import engine, seeding
+from bench.loop import seeding
 from bench.loop.checkpoint import load_weights
 from bench.loop.config import check_overrides, register_resolvers
 from bench.loop.profiling import load_clouds
+from models.build import build_detector
 
 register_resolvers()
 
@@ -33,7 +34,7 @@ register_resolvers()
 def run(cfg: DictConfig) -> dict:
     """Build, load, export and (optionally) verify; returns the manifest."""
     seeding.seed_everything(int(cfg.seed))
-    model = engine.build_detector(cfg.model)
+    model = build_detector(cfg.model)
     source = load_weights(model, str(cfg.checkpoint)) if cfg.checkpoint else f"random weights (seed {cfg.seed})"
     model = model.eval()
     synthetic = {"frames": 1, "sensor": "hdl64", "seed": int(cfg.seed)}

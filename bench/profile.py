@@ -17,11 +17,11 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from bench.api import profile
 from bench.cli_errors import run_cli
 from bench.configs import CONFIG_DIR
 from bench.loop.config import check_overrides, register_resolvers
-from bench.loop.profiling import profile
-from bench.loop.train_speed import format_record, profile_train
+from bench.loop.train_speed import format_record
 
 register_resolvers()
 
@@ -29,13 +29,10 @@ register_resolvers()
 @hydra.main(version_base="1.3", config_path="configs", config_name="profile")
 def main(cfg: DictConfig) -> None:
     out_dir = Path(HydraConfig.get().runtime.output_dir)
+    rec = profile(cfg, out_dir)
     if cfg.mode == "train":
-        rec = profile_train(cfg, out_dir)
         print(format_record(rec) + f"\n-> {out_dir / 'train_speed.json'}")
         return
-    if cfg.mode != "infer":
-        raise ValueError(f"mode={cfg.mode!r}: valid choices are infer, train")
-    rec = profile(cfg, out_dir)
     s = rec["speed"]
     stages = ", ".join(f"{k} {v:.1f}" for k, v in s["stages_ms"].items())
     print(f"{rec['model']} on {s['device_name']} ({rec['precision']}): median {s['latency_ms']['median']:.1f} ms, "

@@ -115,6 +115,17 @@ def test_export_rejects_a_wrong_suffix_and_a_missing_manifest(tmp_path: Path) ->
         load_manifest(tmp_path / "none.onnx")
 
 
+def test_export_command_writes_the_graphs_and_manifest(tmp_path: Path) -> None:
+    """``python -m bench.export``'s ``run`` (the command line's body), verify off so that it runs
+    without onnxruntime too."""
+    from bench.configs import compose
+    from bench.export import run
+
+    out = tmp_path / "pp.onnx"
+    manifest = run(compose("export", ["model=pointpillars_cpu", f"out={out}", "verify=false", "stages=false"]))
+    assert out.exists() and manifest["weights"].startswith("random weights")
+
+
 @needs_ort
 def test_profile_cli_times_onnxruntime_on_the_real_frame(tmp_path: Path) -> None:
     _frames()

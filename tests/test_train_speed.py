@@ -114,3 +114,18 @@ def test_benchmark_interleaves_and_reports_ratios(tiny_detector):
     assert r["variants"]["base"]["speedup_vs_baseline"]["median"] == 1.0
     assert v["speedup_vs_baseline"]["per_round"] == [b / x for b, x in zip(
         r["variants"]["base"]["round_medians_s"], v["round_medians_s"])]
+
+
+def test_profile_train_mode_runs_end_to_end(tmp_path):
+    """``bench.profile mode=train`` as the committed benchmark script calls it (a tiny set, one
+    round): builds the detector and dataset through the loop's own builders and writes its JSON."""
+    from bench.api import profile
+
+    rec = profile(["mode=train", "model=pointpillars_cpu", "dataset=synth_tiny",
+                              f"data_dir={tmp_path / 'data'}", "train_bench.batch_size=1",
+                              "train_bench.batches=1", "train_bench.rounds=1", "train_bench.steps=1",
+                              "train_bench.variants={before: {batch_targets: false}, default: {channels_last: true}}"],
+                  out_dir=tmp_path / "out")
+    assert (tmp_path / "out" / "train_speed.json").exists()
+    assert {"before", "default"} <= set(rec["variants"]) and rec["model"] == "pointpillars_cpu"
+    assert all(v["samples_per_s"] > 0 for v in rec["variants"].values())

@@ -34,6 +34,7 @@ train_bench:
     before: {batch_targets: false}
     targets: {}
     bf16: {bf16_stages: [backbone]}
+    default: {channels_last: true}          # the loop's default train.speed (train/cpu.yaml)
     fast: {bf16_stages: [backbone], channels_last: true}
 results_dir: results
 run_name: profile_${model.name}_${device_kind:${device}}_${precision}${run_suffix:${hydra:job.override_dirname}}

@@ -37,6 +37,7 @@ from bench.data.default import ensure_dataset
 from bench.io_atomic import atomic_write_json
 from bench.loop import engine, metrics, seeding
 from bench.loop.engine import build_optimizer
+from models.build import build_detector
 
 STAGES = ("encoder", "backbone", "head")
 
@@ -236,7 +237,7 @@ def profile_train(cfg: DictConfig, out_dir: Any) -> dict[str, Any]:
     ds = engine.build_dataset(cfg.dataset, cfg.dataset.train_split, cfg.model.point_cloud_range, train=True,
                               seed=int(cfg.seed))
     data = time_data(ds, int(b.batch_size), int(b.batches), int(cfg.seed))
-    model = engine.build_detector(cfg.model)
+    model = build_detector(cfg.model)
     res = benchmark(model, data["batches"], variants, rounds=int(b.rounds), steps=int(b.steps),
                     batch_size=int(b.batch_size))
     per_sample = statistics.median(data["seconds"]) / int(b.batch_size)
