@@ -28,7 +28,7 @@ def main(cfg: DictConfig) -> None:
                                 f"results_dir={cfg.results_dir}) or point results_dir= at a results folder")
     figure = OmegaConf.to_container(cfg.main, resolve=True)
     recall = OmegaConf.to_container(cfg.recall, resolve=True)
-    lb = build(results_dir, cfg.ap_set, list(cfg.metrics), cfg.classes, figure, recall)
+    lb = build(results_dir, cfg.ap_set, list(cfg.metrics), cfg.classes, figure, recall, list(cfg.budgets_cpu_min))
     command = "python -m bench.leaderboard " + " ".join(sys.argv[1:])
     paths = write_all(lb, Path(to_absolute_path(str(cfg.out_dir))), cfg.title, command.strip(), figure,
                       cfg.ap_set, recall)

@@ -148,6 +148,13 @@ def test_leaderboard_shows_curves_and_marks_rows_without_a_plateau(tmp_path: Pat
     paths = lb.write_all(board, tmp_path / "out", "t", "cmd", {"cls": "Car", "metric": "3d", "difficulty": "moderate"},
                          "R40", {"stage": "pre_nms", "metric": "3d", "iou": 0.7})
     assert paths["curves_png"].is_file() and "## curves" in paths["md"].read_text()
+    # equal compute: evaluations at 110 CPU-s per epoch; a budget past the runs' training is '-'
+    budget = lb.equal_budget_table(board.groups, {"cls": "Car", "metric": "3d", "difficulty": "moderate"}, "R40",
+                                   [2, 4, 10]).set_index("configuration")
+    assert list(budget.loc["pointpillars_cpu@synth_hdl64", ["2 CPU-min", "4 CPU-min", "10 CPU-min"]]) == \
+        ["11.00 ± 1.00", "30.00 ± 1.00", "-"]
+    assert budget.loc["second_lite_cpu@synth_hdl64", "2 CPU-min"] == "-"
+    assert "## equal_budget" in paths["md"].read_text()
 
 
 # ----------------------------------------------------------------------------- training runs

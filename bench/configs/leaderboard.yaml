@@ -7,6 +7,7 @@ metrics: [3d, bev]                    # AP tables, in order
 classes: null                         # null: every class the runs report
 main: {cls: Car, metric: 3d, difficulty: moderate}   # the figure for the noise check and AP-vs-FPS
 recall: {stage: pre_nms, metric: 3d, iou: 0.7}       # the recall-vs-RoIs table and plot
+budgets_cpu_min: [10, 20, 30]         # the equal-budget table: main figure within B training CPU-minutes
 title: "Leaderboard"
 
 hydra:

@@ -294,6 +294,33 @@ def curves_table(groups: Sequence[Group], main: dict[str, str], ap_set: str) -> 
     return pd.DataFrame(rows)
 
 
+def _ap_within_budget(run: dict[str, Any], main: dict[str, str], ap_set: str, cpu_min: float) -> float | None:
+    """The main figure of the last evaluation whose training CPU time was within ``cpu_min``
+    (what stopping there would have given); None when the run's first evaluation came later or
+    the run stopped before the budget (it cannot say what the budget would have given)."""
+    curve = [p for p in run.get("curve") or [] if p.get("train_cpu_s") is not None]
+    within = [p for p in curve if p["train_cpu_s"] <= 60 * cpu_min]
+    if not within or max(p["train_cpu_s"] for p in curve) < 60 * cpu_min:
+        return None
+    v = _dig(within[-1], "ap", main["cls"], main["metric"], ap_set, main["difficulty"])
+    return None if v is None else float(v)
+
+
+def equal_budget_table(groups: Sequence[Group], main: dict[str, str], ap_set: str,
+                       budgets_cpu_min: Sequence[float]) -> pd.DataFrame:
+    """AP at equal training compute: per configuration and budget B (training CPU-minutes, all
+    cores, evaluations excluded), the main figure of its last evaluation within B, mean ± sd
+    over seeds; '-' when the runs trained less than B or had no evaluation within it."""
+    rows = []
+    for g in groups:
+        row: dict[str, Any] = {"configuration": g.label, "seeds": len(g.runs)}
+        for b in budgets_cpu_min:
+            values = [_ap_within_budget(r, main, ap_set, b) for r in g.runs]
+            row[f"{b:g} CPU-min"] = "-" if None in values else stat(values).text()
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def _swept(overrides: Sequence[str]) -> dict[str, str]:
     out = {}
     for o in overrides:
@@ -411,7 +438,7 @@ class Leaderboard:
 
 def build(results_dir: Path, ap_set: str = "R40", metrics: Sequence[str] = ("3d", "bev"),
           classes: Sequence[str] | None = None, main: dict[str, str] | None = None,
-          recall: dict[str, Any] | None = None) -> Leaderboard:
+          recall: dict[str, Any] | None = None, budgets_cpu_min: Sequence[float] = (10, 20, 30)) -> Leaderboard:
     main = main or {"cls": "Car", "metric": "3d", "difficulty": "moderate"}
     recall = recall or {"stage": "pre_nms", "metric": "3d", "iou": 0.7}
     done, others = load_runs(results_dir)
@@ -440,6 +467,10 @@ def build(results_dir: Path, ap_set: str = "R40", metrics: Sequence[str] = ("3d"
     tables["curves"] = (f"Learning curves: {main['cls']} {main['metric']} {main['difficulty']} ({ap_set}) on the val "
                         f"split during training, mean over seeds; plateau: every seed's curve had stopped improving "
                         f"beyond its bootstrap noise (bench.loop.curve)", curves_table(groups, main, ap_set))
+    tables["equal_budget"] = (f"{main['cls']} {main['metric']} {main['difficulty']} ({ap_set}) at equal training "
+                              f"compute: the last evaluation within B CPU-minutes of training (all cores, "
+                              f"evaluations excluded); '-': a run trained less than B",
+                              equal_budget_table(groups, main, ap_set, budgets_cpu_min))
     profiles = profile_table(results_dir)
     if not profiles.empty:
         tables["profiles"] = ("Profiles without training (python -m bench.profile; device as measured)", profiles)
