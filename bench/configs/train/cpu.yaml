@@ -26,13 +26,15 @@ train:
   amp: true                     # mixed precision on CUDA only (ignored on CPU)
   amp_dtype: float16            # float16 (with a GradScaler) | bfloat16
   keep_checkpoints: 2
-  # CPU training speed (bench.loop.train_speed, docs/training_speed.md): bf16 autocast (AMX) for
-  # these stages, channels-last 2D convolutions, the anchor targets of a batch in one pass. bf16 is
-  # off by default: what it costs in AP when training has not been measured yet ([backbone] turns it on).
+  # CPU training speed (bench.loop.train_speed, docs/training_speed.md): bf16 autocast for these
+  # stages, channels-last 2D convolutions, the anchor targets of a batch in one pass. All off by
+  # default: measured with priority on this 2-core CPU (results/benchmarks/train_speed.md), none
+  # was faster (batched targets x0.78 for pointpillars_cpu, x1.0 for the others; channels-last
+  # x1.0) and bf16 training was 5-6x slower.
   speed:
     bf16_stages: []
-    channels_last: true
-    batch_targets: true
+    channels_last: false
+    batch_targets: false
   # Stop at a plateau of the learning curve (needs eval.every; docs/learning_curves.md): when the
   # last `patience` evaluations of eval.metric are no better than the earlier best by more than its
   # bootstrap 95 % half-width (or plateau_min_delta AP points, the larger), or at max_epochs.

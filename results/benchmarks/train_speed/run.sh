@@ -4,8 +4,8 @@
 #   sh results/benchmarks/train_speed/run.sh
 # Writes results/benchmarks/train_speed/<model>.json and prints one line per variant.
 set -e
-for m in pointpillars_cpu pillarbin_cpu second_lite_cpu centerpoint_cpu; do
-  nice -n 10 python -m bench.profile mode=train model=$m train_bench.rounds=6 train_bench.steps=2 \
+for m in pointpillars_cpu pillarbin_cpu second_lite_cpu; do
+  python -m bench.profile mode=train model=$m train_bench.rounds=6 train_bench.steps=2 \
       results_dir=/tmp/train_speed_bench
   cp "/tmp/train_speed_bench/profile/profile_${m}_cpu_fp32__mode=train,train_bench.rounds=6,train_bench.steps=2/train_speed.json" \
       results/benchmarks/train_speed/$m.json
