@@ -1,15 +1,19 @@
-"""Losses of the dense heads: the one home for them (anchor, center and bin heads import these).
+"""Losses of the heads: the one home for them (the anchor, center and bin heads and the two-stage
+RoI head import these).
 
 All functions are element-wise or reduce only where their docstring says so, so each head
 chooses its own normalisation (OpenPCDet's conventions are noted where they apply).
 """
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from bench.geometry.boxes import box_corners
 
 
 def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
@@ -105,3 +109,20 @@ def masked_l1(pred: Tensor, target: Tensor, num: Tensor | float) -> Tensor:
     valid = ~torch.isnan(target)
     diff = torch.where(valid, pred - target, torch.zeros_like(pred)).abs()
     return diff.sum(0) / torch.clamp(torch.as_tensor(num, dtype=pred.dtype, device=pred.device), min=1.0)
+
+
+def corner_loss(pred: Tensor, target: Tensor, beta: float = 1.0) -> Tensor:
+    """Corner regularisation of boxes, as OpenPCDet's ``get_corner_loss_lidar`` (loss_utils.py).
+
+    Args:
+        pred, target: (K, 7) LiDAR boxes, row i of one against row i of the other.
+        beta: smooth-L1 change point on the corner distance (1.0 in OpenPCDet).
+    Returns:
+        (K,) the smooth L1 of each of the 8 corner distances, averaged over the corners; the
+        target also counts turned by pi (whichever is nearer), so a heading flip costs nothing.
+    """
+    flipped = target.clone()
+    flipped[:, 6] = flipped[:, 6] + math.pi
+    p = box_corners(pred)
+    dist = torch.minimum((p - box_corners(target)).norm(dim=-1), (p - box_corners(flipped)).norm(dim=-1))
+    return smooth_l1(dist, beta).mean(dim=1)
