@@ -92,7 +92,10 @@ class FramePredictions(NamedTuple):
 
     detections: after score threshold, NMS and the detection cap (what is evaluated).
     candidates: the top-K candidates before NMS, sorted by score (what RoI recall reads).
+    proposals:  a two-stage detector's RoIs, the first stage's boxes kept for refinement in
+                their rank order (what the recall-against-RoIs study reads); None otherwise.
     """
 
     detections: Detections
     candidates: Detections
+    proposals: Detections | None = None

@@ -10,7 +10,7 @@ from bench.eval import recall
 from bench.eval.kitti_ap import evaluate
 from bench.eval.label_files import evaluate_dirs
 
-__all__ = ["evaluate", "evaluate_dirs", "roi_recall", "write_recall"]
+__all__ = ["evaluate", "evaluate_dirs", "roi_recall", "proposal_recall", "write_recall"]
 
 
 def __getattr__(name: str):
@@ -18,6 +18,6 @@ def __getattr__(name: str):
         return evaluate
     if name == "evaluate_dirs":
         return evaluate_dirs
-    if name in ("roi_recall", "write_recall"):
+    if name in ("roi_recall", "proposal_recall", "write_recall"):
         return getattr(recall, name)
     raise AttributeError(f"module 'bench.eval' has no attribute {name!r}")

@@ -9,6 +9,12 @@ default (any RoI may cover any object); pass ``gt_labels`` for class-aware recal
 
 Call it once with a detector's pre-NMS candidates (``FramePredictions.candidates``) and once with
 its detections, tagging ``stage``; concatenate and :func:`write_recall` the result.
+
+Two-stage detectors: :func:`proposal_recall` is the recall against the number of RoIs as the
+PV-RCNN++ paper measures it -- of ground truth by the first K RoIs the first stage keeps for
+refinement (``FramePredictions.proposals``), in their rank order. The ``mean_kept`` column says
+how many candidates a frame really had within each budget: a detector that keeps 100 RoIs at
+test time has the same recall at K = 100 and K = 500, and the table shows why.
 """
 from __future__ import annotations
 
@@ -27,12 +33,13 @@ from bench.io_atomic import atomic_path, atomic_write_text
 from models.types import Detections
 
 DEFAULT_KS = (10, 20, 50, 100, 200, 300, 500)
-COLUMNS = ["stage", "k", "iou", "metric", "recall", "recalled", "num_gt"]
+COLUMNS = ["stage", "k", "iou", "metric", "recall", "recalled", "num_gt", "mean_kept"]
 
 
 def roi_recall(gt_boxes: Sequence[Tensor], candidates: Sequence[Detections],
                ks: Sequence[int] = DEFAULT_KS, ious: Sequence[float] = (0.5, 0.7),
-               stage: str = "candidates", gt_labels: Sequence[Tensor] | None = None) -> pd.DataFrame:
+               stage: str = "candidates", gt_labels: Sequence[Tensor] | None = None,
+               ordered: bool = False) -> pd.DataFrame:
     """Recall of ground truth by the top-K candidates of each frame.
 
     Args:
@@ -42,9 +49,12 @@ def roi_recall(gt_boxes: Sequence[Tensor], candidates: Sequence[Detections],
         ious: IoU thresholds (recall counts IoU > threshold).
         stage: value of the ``stage`` column (e.g. "pre_nms", "post_nms").
         gt_labels: per frame (M,) labels; when given, only candidates of the same label count.
+        ordered: take the candidates in the order given (already ranked, e.g. RoIs) instead of
+            sorting them by score.
     Returns:
         DataFrame with one row per (k, iou, metric in {"bev", "3d"}): columns ``stage, k, iou,
-        metric, recall`` (a fraction in [0, 1], NaN without ground truth), ``recalled``, ``num_gt``.
+        metric, recall`` (a fraction in [0, 1], NaN without ground truth), ``recalled``, ``num_gt``,
+        ``mean_kept`` (candidates per frame within the budget, min(k, available), over all frames).
     """
     if len(gt_boxes) != len(candidates):
         raise ValueError(f"roi_recall: {len(gt_boxes)} ground-truth frames but {len(candidates)} candidate frames")
@@ -53,11 +63,13 @@ def roi_recall(gt_boxes: Sequence[Tensor], candidates: Sequence[Detections],
         raise ValueError(f"roi_recall: ks must be positive integers, got {ks}")
     hits = {(k, t, m): 0 for k in ks for t in ious for m in ("bev", "3d")}
     num_gt = 0
+    available = torch.tensor([len(det.boxes) for det in candidates], dtype=torch.float64)
     for i, (gt, det) in enumerate(zip(gt_boxes, candidates)):
         num_gt += len(gt)
         if len(gt) == 0 or len(det.boxes) == 0:
             continue
-        order = torch.argsort(det.scores, descending=True)[: ks[-1]]
+        order = (torch.arange(len(det.boxes), device=det.boxes.device) if ordered
+                 else torch.argsort(det.scores, descending=True, stable=True))[: ks[-1]]
         boxes = det.boxes[order].to(gt)
         for metric, fn in (("bev", bev_iou), ("3d", iou3d)):
             iou = fn(gt, boxes)                                     # (M, K')
@@ -69,9 +81,28 @@ def roi_recall(gt_boxes: Sequence[Tensor], candidates: Sequence[Detections],
                 col = best[:, min(k, best.shape[1]) - 1]
                 for t in ious:
                     hits[(k, t, metric)] += int((col > t).sum())
+    kept = {k: float(available.clamp(max=k).mean()) if len(available) else 0.0 for k in ks}
     rows = [{"stage": stage, "k": k, "iou": t, "metric": m, "recall": (n / num_gt) if num_gt else float("nan"),
-             "recalled": n, "num_gt": num_gt} for (k, t, m), n in hits.items()]
+             "recalled": n, "num_gt": num_gt, "mean_kept": kept[k]} for (k, t, m), n in hits.items()]
     return pd.DataFrame(rows, columns=COLUMNS).sort_values(["metric", "iou", "k"], ignore_index=True)
+
+
+def proposal_recall(gt_boxes: Sequence[Tensor], proposals: Sequence[Detections],
+                    ks: Sequence[int] = DEFAULT_KS, ious: Sequence[float] = (0.5, 0.7),
+                    stage: str = "rois", gt_labels: Sequence[Tensor] | None = None) -> pd.DataFrame:
+    """Recall of ground truth among the first K RoIs of a two-stage detector, K in ``ks``.
+
+    Args:
+        gt_boxes: per frame (M, 7) LiDAR ground-truth boxes.
+        proposals: per frame the RoIs the first stage kept, in rank (score) order
+            (``FramePredictions.proposals``, or ``RoIs.frames()`` of :mod:`models.two_stage`).
+        ks, ious, stage, gt_labels: as :func:`roi_recall` (class-agnostic by default, as
+            OpenPCDet's ``recall_roi_*``).
+    Returns:
+        :func:`roi_recall`'s table, its ``stage`` column ``"rois"``. The RoIs are taken in the
+        order given, so "first K" is the first stage's own ranking.
+    """
+    return roi_recall(gt_boxes, proposals, ks=ks, ious=ious, stage=stage, gt_labels=gt_labels, ordered=True)
 
 
 def write_recall(df: pd.DataFrame, out_dir: str | os.PathLike) -> tuple[Path, Path]:

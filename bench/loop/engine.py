@@ -290,9 +290,20 @@ def _backward_step(loss: Tensor, model: nn.Module, optimizer: torch.optim.Optimi
 # ----------------------------------------------------------------------------- inference
 
 @torch.no_grad()
+def predict_frames(model: nn.Module, points: Sequence[Tensor]) -> list[FramePredictions]:
+    """``model.predict(points)``; for a two-stage detector, which exposes
+    ``predict_with_proposals(points) -> (list[FramePredictions], RoIs)`` (:mod:`models.two_stage`),
+    its predictions with each frame's RoIs in ``FramePredictions.proposals`` (the RoI-recall study
+    reads them)."""
+    if not hasattr(model, "predict_with_proposals"):
+        return model.predict(points)
+    preds, rois = model.predict_with_proposals(points)
+    return [p._replace(proposals=r) for p, r in zip(preds, rois.frames())]
+
+
 def predict_dataset(model: nn.Module, loader: Iterable, device: str, progress: bool = True,
                     max_frames: int | None = None, stop: StopRequest | None = None) -> list[tuple[str, Any, Tensor]]:
-    """Run ``model.predict`` over a loader of val batches (returns early when ``stop`` is set).
+    """Run :func:`predict_frames` over a loader of val batches (returns early when ``stop`` is set).
 
     Returns: per frame ``(frame_id, FramePredictions on CPU, gt boxes (M, 7) on CPU)``.
     """
@@ -300,9 +311,10 @@ def predict_dataset(model: nn.Module, loader: Iterable, device: str, progress: b
     out: list[tuple[str, Any, Tensor]] = []
     to_cpu = lambda d: Detections(d.boxes.float().cpu(), d.scores.float().cpu(), d.labels.cpu())  # noqa: E731
     for batch in progress_bar(loader, desc="predict", disable=not progress, unit="batch", leave=False, dynamic_ncols=True):
-        preds = model.predict(batch.to(device).points)
+        preds = predict_frames(model, batch.to(device).points)
         for fid, p, gt in zip(batch.frame_ids, preds, batch.boxes):
-            out.append((fid, FramePredictions(to_cpu(p.detections), to_cpu(p.candidates)), gt.cpu()))
+            proposals = None if p.proposals is None else to_cpu(p.proposals)
+            out.append((fid, FramePredictions(to_cpu(p.detections), to_cpu(p.candidates), proposals), gt.cpu()))
         if (max_frames is not None and len(out) >= max_frames) or (stop is not None and stop.requested):
             break
     return out[:max_frames] if max_frames is not None else out

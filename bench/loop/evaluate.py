@@ -27,7 +27,7 @@ from bench import distributed as D
 from bench.data.kitti import detections_to_kitti, select, write_label
 from bench.eval import kitti_ap
 from bench.eval.kitti_ap import evaluate, pr_curves
-from bench.eval.recall import roi_recall, write_recall
+from bench.eval.recall import proposal_recall, roi_recall, write_recall
 from bench.loop import checkpoint as ckpt
 from bench.loop import engine, plots
 from bench.loop.memory import PeakMemory
@@ -89,11 +89,15 @@ def write_predictions(out_dir: Path, frame_ids: Sequence[str], preds: Sequence[A
 def recall_tables(frames: Sequence[tuple[str, Any, torch.Tensor]], ks: Sequence[int],
                   ious: Sequence[float]) -> pd.DataFrame:
     """RoI recall of the ground truth (boxes of the evaluated classes in range) before NMS (the
-    top-K candidates) and after it (the final detections); a ``stage`` column tells them apart."""
+    top-K candidates) and after it (the final detections); for a two-stage detector (every frame
+    carries ``proposals``, see :func:`bench.loop.engine.predict_frames`) also among its first K
+    RoIs (stage ``rois``, :func:`bench.eval.recall.proposal_recall`). A ``stage`` column tells them apart."""
     gt = [f[2] for f in frames]
-    pre = roi_recall(gt, [f[1].candidates for f in frames], ks=list(ks), ious=tuple(ious), stage="pre_nms")
-    post = roi_recall(gt, [f[1].detections for f in frames], ks=list(ks), ious=tuple(ious), stage="post_nms")
-    return pd.concat([pre, post], ignore_index=True)
+    tables = [roi_recall(gt, [f[1].candidates for f in frames], ks=list(ks), ious=tuple(ious), stage="pre_nms"),
+              roi_recall(gt, [f[1].detections for f in frames], ks=list(ks), ious=tuple(ious), stage="post_nms")]
+    if frames and all(f[1].proposals is not None for f in frames):
+        tables.append(proposal_recall(gt, [f[1].proposals for f in frames], ks=list(ks), ious=tuple(ious)))
+    return pd.concat(tables, ignore_index=True)
 
 
 def recall_block(df: pd.DataFrame, ks: Sequence[int], ious: Sequence[float]) -> dict[str, Any]:

@@ -17,6 +17,8 @@ Tables (Markdown ``leaderboard.md``, LaTeX ``leaderboard.tex``, one CSV per tabl
   in inference and training, peak CUDA memory - each with the device it was measured on; and
   one ``<runtime>_ms`` column per deployment runtime from the profiles (bench.deploy.leaderboard);
 * ``recall``: RoI recall vs number of candidates K (pre-NMS by default, 3D IoU 0.7);
+* ``recall_rois``: for two-stage detectors only (runs with a ``recall.rois`` block), recall among
+  the first K RoIs the first stage keeps (the PV-RCNN++ paper's recall against RoIs);
 * ``ablation_<experiment>``: runs launched with ``experiment=...``, one column per swept key;
 * ``noise``: every pair of rows compared on the main figure (Car 3D moderate by default): a
   difference is called real only when it exceeds the sum of both rows' noise half-widths (the
@@ -432,6 +434,12 @@ def build(results_dir: Path, ap_set: str = "R40", metrics: Sequence[str] = ("3d"
     tables["recall"] = (f"RoI recall (%) vs number of RoIs K ({recall['stage']}, {recall['metric']} IoU "
                         f"{recall['iou']})", disp)
     longs.append(lng)
+    two_stage = [g for g in groups if any(_dig(r, "recall", "rois") for r in g.runs)]
+    if two_stage:   # the paper's recall against RoIs: the first K RoIs of two-stage detectors
+        disp, lng = recall_table(two_stage, "rois", recall["metric"], recall["iou"])
+        tables["recall_rois"] = (f"Recall (%) among a two-stage detector's first K RoIs ({recall['metric']} IoU "
+                                 f"{recall['iou']})", disp)
+        longs.append(lng)
     for name, df in ablation_tables(groups, main, ap_set).items():
         tables[name] = (f"Ablation {name.removeprefix('ablation_')} ({ap_set}, %)", df)
     tables["noise"] = (f"Which differences are real: {main['cls']} {main['metric']} {main['difficulty']} "

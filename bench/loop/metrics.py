@@ -37,7 +37,9 @@ half-written file and a killed run is visibly not completed. Top-level keys::
                     cover only that view; bench.loop.evaluate)
     recall          {"ks": [K...], "ious": [0.5, 0.7],
                      "pre_nms":  {"bev": {"0.5": [recall per K], "0.7": [...]}, "3d": {...}},
-                     "post_nms": {...}}   (RoI recall, bench.eval.recall; fractions 0..1)
+                     "post_nms": {...},
+                     "rois": {...}}       (RoI recall, bench.eval.recall; fractions 0..1; "rois":
+                                          two-stage detectors only, recall among their first K RoIs)
     memory          {"train": PeakMemory block, "inference": PeakMemory block}; a PeakMemory block
                     is {"cpu_rss_peak_mb", "cpu_rss_start_mb", "cpu_children_rss_peak_mb",
                     "cuda_allocated_peak_mb", "cuda_reserved_peak_mb"} (MiB; CUDA null on CPU)
