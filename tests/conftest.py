@@ -66,3 +66,13 @@ def in_fresh_process(test):
             pytest.skip(proc.stdout.strip().splitlines()[-1])
         assert proc.returncode == 0 and "1 passed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-2000:]
     return wrapper
+
+
+@pytest.fixture
+def one_thread():
+    """torch on one intra-op thread for the test, restored after: tiny tensors run fastest so
+    and do not fight the other jobs on a shared machine for its cores."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

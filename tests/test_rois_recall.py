@@ -19,6 +19,8 @@ from bench.loop.evaluate import recall_block, recall_tables
 from models.two_stage.proposals import ProposalLayer, RoIs
 from models.types import Detections, FramePredictions
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 GT = torch.tensor([[10.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0],
                    [20.0, 5.0, -1.0, 4.0, 2.0, 1.5, 0.3],
                    [30.0, -5.0, -1.0, 4.0, 2.0, 1.5, -0.4]])

@@ -15,6 +15,8 @@ from models.two_stage.roi_head import RoIGridHead, RoIHeadOutput, to_roi_frame
 from models.two_stage.roi_targets import RoITargets, RoITargetSampler
 from models.types import Detections
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 CAR = [4.0, 2.0, 1.5]
 
 
@@ -220,16 +222,7 @@ def test_decode_uses_valid_rois_and_their_labels():
     assert torch.allclose(dets[0].boxes, rois.boxes[0, :2])      # zero codes leave the RoI as it is
 
 
-@pytest.fixture
-def one_thread():
-    """Tiny layers run fastest on one thread (and do not fight other jobs for the cores)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def test_head_overfits_a_few_rois(one_thread):
+def test_head_overfits_a_few_rois():
     torch.manual_seed(0)
     gt = [torch.tensor([_box(10, 0), _box(20, 5, yaw=0.3)])]
     gt_lab = [torch.tensor([0, 0])]
@@ -243,9 +236,9 @@ def test_head_overfits_a_few_rois(one_thread):
     targets = head.assign_targets(rois, gt, gt_lab, generator=torch.Generator().manual_seed(0))
     assert targets.reg_valid.any() and (~targets.reg_valid).any()
     feats = targets.rois.boxes.reshape(-1, 7, 1)                  # features: the RoI box itself
-    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2)
     first = None
-    for _ in range(300):
+    for _ in range(120):
         losses = head.train().loss(head(feats), targets)
         first = first if first is not None else {k: float(v.detach()) for k, v in losses.items()}
         opt.zero_grad()

@@ -13,6 +13,8 @@ import torch
 from bench.geometry.iou import bev_iou, iou3d
 from models.two_stage import ops
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
@@ -115,6 +117,20 @@ def test_ball_query_matches_the_loop(device, monkeypatch):
     monkeypatch.setattr(ops, "_PAIRS", 1)            # one centre per chunk: same answer
     idx1, valid1 = ops.ball_query(centers.to(device), points.to(device), 1.0, 8)
     assert torch.equal(idx1, idx) and torch.equal(valid1, valid)
+
+
+def test_ball_query_over_many_chunks_matches_a_dense_reference():
+    """Centres in many x-ordered chunks (and on a scene wider than a window): same as the dense test."""
+    gen = torch.Generator().manual_seed(6)
+    points = torch.rand(3000, 3, generator=gen, dtype=torch.float64) * torch.tensor([40.0, 10.0, 2.0], dtype=torch.float64)
+    centers = points[torch.randperm(3000, generator=gen)[:700]] + 0.05
+    idx, valid = ops.ball_query(centers, points, 0.6, 5)
+    inside = ((centers[:, None, :] - points[None]) ** 2).sum(-1) < 0.36            # all pairs, no window
+    count = inside.sum(1).clamp(max=5)
+    first = torch.where(inside, torch.arange(3000), 3000).sort(dim=1).values[:, :5]   # first 5 hits in index order
+    want = torch.where(torch.arange(5) < count[:, None], first, torch.where(count[:, None] > 0, first[:, :1], 0))
+    assert torch.equal(idx, want) and torch.equal(valid.sum(1), count)
+    assert (count == 5).sum() > 100 and (count < 5).sum() > 10
 
 
 def test_roi_grid_points_match_the_box_frame_loop():

@@ -13,7 +13,8 @@ with the kernel's selection rules kept so that a checkpoint reads the same neigh
 
 Boxes are LiDAR boxes ``(x, y, z, l, w, h, yaw)`` with the geometric centre, as
 :mod:`bench.geometry.boxes` defines them. Queries over (points x boxes) or (centres x points) run
-in chunks so that no temporary exceeds about ``_PAIRS`` elements.
+in chunks so that no temporary exceeds about ``_PAIRS`` elements; the ball query compares each
+centre only with the points in its x window.
 """
 from __future__ import annotations
 
@@ -95,20 +96,21 @@ def farthest_point_sample(points: Tensor, k: int) -> Tensor:
         return torch.zeros(0, dtype=torch.long, device=points.device)
     if n == 0:
         raise ValueError(f"farthest_point_sample: no points to sample {k} from")
-    xyz = points[:, :3]
     m = min(k, n)
-    idx = torch.zeros(m, dtype=torch.long, device=points.device)
-    nearest = torch.full((n,), 1e10, dtype=xyz.dtype, device=points.device)
-    last = idx[:1]                                         # a (1,) tensor: no host sync per step on CUDA
-    for j in range(1, m):
-        d = xyz - xyz.index_select(0, last)
-        # x, y, z summed in the kernel's order.
-        nearest = torch.minimum(nearest, d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
-        last = nearest.argmax().view(1)
-        idx[j:j + 1] = last
-    if m < k:
-        idx = idx.repeat(math.ceil(k / m))[:k]
-    return idx
+    x, y, z = (points[:, i].contiguous() for i in range(3))
+    nearest = torch.full((n,), 1e10, dtype=x.dtype, device=x.device)
+    d2, tmp = torch.empty_like(x), torch.empty_like(x)
+    idx, last = [0], 0
+    for _ in range(1, m):
+        # In-place into two buffers: a step costs a few passes over N floats, no allocation.
+        torch.sub(x, x[last], out=d2).mul_(d2)                    # x, y, z summed in the kernel's order
+        d2.add_(torch.sub(y, y[last], out=tmp).mul_(tmp))
+        d2.add_(torch.sub(z, z[last], out=tmp).mul_(tmp))
+        torch.minimum(nearest, d2, out=nearest)
+        last = int(nearest.argmax())
+        idx.append(last)
+    out = torch.tensor(idx, dtype=torch.long, device=points.device)
+    return out.repeat(math.ceil(k / m))[:k] if m < k else out
 
 
 def ball_query(centers: Tensor, points: Tensor, radius: float, k: int) -> tuple[Tensor, Tensor]:
@@ -130,23 +132,48 @@ def ball_query(centers: Tensor, points: Tensor, radius: float, k: int) -> tuple[
     if k < 1:
         raise ValueError(f"ball_query: k={k} must be >= 1")
     m, n = centers.shape[0], points.shape[0]
-    idx = torch.zeros((m, k), dtype=torch.long, device=centers.device)
+    first = torch.full((m, k), n, dtype=torch.long, device=centers.device)     # n = "no neighbour"
     count = torch.zeros(m, dtype=torch.long, device=centers.device)
-    r2 = float(radius) ** 2
-    step = _rows_per_chunk(n)
-    for start in range(0, m, step):
-        c = centers[start:start + step, :3]
-        d = c[:, None, :] - points[None, :, :3]                               # (m_c, N, 3)
-        inside = (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]) < r2
-        rank = inside.cumsum(dim=1)                                           # 1-based rank of a hit
-        take = inside & (rank <= k)
-        row, col = take.nonzero(as_tuple=True)                                # row-major: index order
-        idx[start + row, rank[row, col] - 1] = col
-        count[start:start + step] = rank[:, -1].clamp(max=k) if n else 0
+    if m and n:
+        _ball_query_windows(centers[:, :3], points[:, :3], float(radius), first, count)
     valid = torch.arange(k, device=centers.device)[None, :] < count[:, None]
-    # Pad with the first neighbour; empty balls keep index 0.
-    idx = torch.where(valid, idx, idx[:, :1])
-    return idx, valid
+    # Pad with the first neighbour; empty balls get index 0.
+    first = torch.where(valid, first, torch.where(count[:, None] > 0, first[:, :1], torch.zeros_like(first)))
+    return first, valid
+
+
+def _ball_query_windows(centers: Tensor, points: Tensor, radius: float, first: Tensor, count: Tensor) -> None:
+    """Fill ``first`` (M, k) with the k smallest neighbour indices of each centre and ``count``
+    (M,) with its neighbour count (capped at k).
+
+    Only points within ``radius`` along x of a centre can be its neighbours, so points are
+    sorted by x once and centres, taken in x order in chunks, are each compared with the x
+    window their chunk spans (on a 70 m scene with a 0.8 m radius, a few per cent of all pairs)
+    -- then the exact distance test, and the k smallest *original* indices among the hits (a
+    top-k), which is the kernel's "first k in index order".
+    """
+    n, k = points.shape[0], first.shape[1]
+    xs, perm = points[:, 0].sort(stable=True)
+    sorted_pts = points[perm]
+    r2 = torch.tensor(radius, dtype=points.dtype) ** 2                      # the kernel's float radius**2
+    pad = abs(radius) * (1 + 1e-5) + 1e-6                                   # never cut a pair by rounding
+    order = centers[:, 0].argsort()
+    chunk = max(1, min(128, _PAIRS // n))
+    for start in range(0, centers.shape[0], chunk):
+        ci = order[start:start + chunk]
+        c = centers[ci]
+        lo = int(torch.searchsorted(xs, c[:, 0].min() - pad))
+        hi = int(torch.searchsorted(xs, c[:, 0].max() + pad, right=True))
+        if hi <= lo:
+            continue
+        q = sorted_pts[lo:hi]
+        d2 = (c[:, 0:1] - q[:, 0]).square_()                                # (c, W), x, y, z in order
+        d2.add_((c[:, 1:2] - q[:, 1]).square_()).add_((c[:, 2:3] - q[:, 2]).square_())
+        inside = d2 < r2.to(d2.device)
+        key = torch.where(inside, perm[lo:hi], n)                           # original index, or n
+        take = min(k, hi - lo)
+        first[ci, :take] = key.topk(take, dim=1, largest=False, sorted=True).values
+        count[ci] = inside.sum(dim=1).clamp(max=k)
 
 
 def roi_grid_points(rois: Tensor, grid_size: int) -> Tensor:
