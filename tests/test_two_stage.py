@@ -61,8 +61,12 @@ def test_proposal_layer_train_and_test_numbers_and_top_n():
     assert test.boxes.shape[1] == 5 and test.valid.all()
     low = ProposalLayer(pre_nms_top_n_test=30, post_nms_top_n_test=30, score_threshold=0.5).eval()(cand)
     assert int(low.valid.sum()) == int((scores >= 0.5).sum())
+    only3 = layer.eval()(cand, num_rois=3)                                          # refine only K = 3
+    assert only3.boxes.shape[1] == 3 and torch.equal(only3.boxes[0], test.boxes[0, :3])
     with pytest.raises(ValueError, match="post_nms_top_n_test"):
         ProposalLayer(post_nms_top_n_test=0)
+    with pytest.raises(ValueError, match="num_rois=0"):
+        layer(cand, num_rois=0)
 
 
 # -- target sampling --------------------------------------------------------------------------

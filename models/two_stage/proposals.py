@@ -93,9 +93,10 @@ class ProposalLayer(nn.Module):
         """R, the padded RoI count of the current mode."""
         return (self.train_numbers if self.training else self.test_numbers)[1]
 
-    def frame(self, cand: Detections) -> Detections:
-        """One frame's candidates (K, 7+) -> its kept RoIs (<= R), by descending score."""
+    def frame(self, cand: Detections, num_rois: int | None = None) -> Detections:
+        """One frame's candidates (K, 7+) -> its kept RoIs (<= R, or <= ``num_rois``), by descending score."""
         pre, post, iou = self.train_numbers if self.training else self.test_numbers
+        post = post if num_rois is None else num_rois
         boxes, scores, labels = cand.boxes[:, :7], cand.scores, cand.labels
         if self.score_threshold is not None:
             keep = scores >= self.score_threshold
@@ -106,7 +107,13 @@ class ProposalLayer(nn.Module):
         return Detections(boxes[kept], scores[kept], labels[kept])
 
     @torch.no_grad()
-    def forward(self, candidates: Sequence[Detections]) -> RoIs:
+    def forward(self, candidates: Sequence[Detections], num_rois: int | None = None) -> RoIs:
         """Per-frame candidates (a :meth:`DenseHead.decode` result) -> padded :class:`RoIs`.
-        No gradient flows back to the first stage through the RoIs (as in OpenPCDet)."""
-        return RoIs.pad([self.frame(c) for c in candidates], self.num_rois)
+
+        ``num_rois`` keeps (and pads to) that many RoIs instead of the mode's count: the study of
+        the second stage's AP when only K RoIs are refined. No gradient flows back to the first
+        stage through the RoIs (as in OpenPCDet)."""
+        if num_rois is not None and int(num_rois) < 1:
+            raise ValueError(f"ProposalLayer: num_rois={num_rois} must be >= 1")
+        size = self.num_rois if num_rois is None else int(num_rois)
+        return RoIs.pad([self.frame(c, size) for c in candidates], size)
