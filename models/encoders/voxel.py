@@ -14,7 +14,7 @@ OpenPCDet's (``conv_input``, ``conv1`` .. ``conv4``, ``conv_out``).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 from torch import Tensor, nn
 
@@ -107,13 +107,27 @@ class SparseVoxelEncoder(nn.Module):
         self.grid = BEVGrid.from_range(list(point_cloud_range), list(voxel_size), 8)
 
     def forward(self, voxels: Voxels) -> Tensor:
+        return self.forward_multi_scale(voxels)[0]
+
+    def forward_multi_scale(self, voxels: Voxels) -> tuple[Tensor, dict[str, Any]]:
+        """The BEV map of :meth:`forward` and the sparse stages it came through.
+
+        Returns:
+            (B, out_channels, ny / 8, nx / 8) BEV features, and ``{"x_conv1": ..., "x_conv4": ...}``
+            spconv ``SparseConvTensor`` s (``.indices`` (V, 4) batch, z, y, x; ``.features`` (V, c_k))
+            at strides 1, 2, 4, 8 (what PV-RCNN's keypoint stage reads); empty for an empty batch.
+        """
         ny, nx = self.sparse_shape[1] // 8, self.sparse_shape[2] // 8
         if len(voxels.coords) == 0:
             # spconv cannot run on an empty tensor; an empty cloud has an all-zero BEV map.
             w = self.conv_input[0].weight
-            return w.new_zeros((voxels.batch_size, self.out_channels, ny, nx))
+            return w.new_zeros((voxels.batch_size, self.out_channels, ny, nx)), {}
         x = spconv.SparseConvTensor(self.vfe(voxels), voxels.coords.int(), self.sparse_shape, voxels.batch_size)
-        x = self.conv_out(self.conv4(self.conv3(self.conv2(self.conv1(self.conv_input(x))))))
-        dense = x.dense()                                                    # (B, C, D, H, W)
+        stages = {}
+        x = self.conv_input(x)
+        for k in range(1, 5):
+            x = getattr(self, f"conv{k}")(x)
+            stages[f"x_conv{k}"] = x
+        dense = self.conv_out(x).dense()                                      # (B, C, D, H, W)
         b, c, d, h, w = dense.shape
-        return dense.reshape(b, c * d, h, w)
+        return dense.reshape(b, c * d, h, w), stages

@@ -1,0 +1,291 @@
+"""VectorPool aggregation (PV-RCNN++, Shi et al. 2022) in plain torch.
+
+As OpenPCDet's ``VectorPoolAggregationModule`` / ``...MSG``
+(``pcdet/ops/pointnet2/pointnet2_stack/pointnet2_modules.py``, kernels in
+``pcdet/ops/pointnet2/pointnet2_stack/src/vector_pool_gpu.cu``): around each query point a cube
+of half-size R is split into ``nx x ny x nz`` sub-voxels; each sub-voxel gets a feature from the
+support points near it; the (sub-voxel, feature) vectors go through a grouped 1x1 conv (one group
+per sub-voxel, so position is kept) and shared MLPs. Two ways to fill a sub-voxel:
+
+* ``local_interpolation`` (keypoint features from points / voxels): the support points in the
+  cube of half-size ``2R`` around the query (OpenPCDet's ``neighbor_distance_multiplier`` 2.0,
+  at most 1000 of them) give each sub-voxel centre its three nearest neighbours; features are
+  inverse-distance interpolated and the three offsets (centre - neighbour, 9 numbers) appended;
+  a query with no neighbour gets zeros.
+* ``voxel_random_choice`` (RoI-grid pooling): the support points inside the cube of half-size R
+  fall into sub-voxels; each sub-voxel takes its lowest-index point's features and offset
+  (OpenPCDet's kernel scans points in index order and keeps the first one of each sub-voxel, so
+  "random" is the storage order); an empty sub-voxel is zeros.
+
+Input channels are first reduced by summing groups of ``num_reduced_channels`` (as OpenPCDet).
+
+One documented difference: when more than ``max_neighbors`` (1000) support points lie in a
+query's cube, OpenPCDet keeps the first 1000 in storage order, this keeps the 1000 nearest.
+Neighbour search hashes the support points into cells (:func:`cube_pairs`), so only nearby pairs
+are ever formed; everything is vectorized, with a loop over frames only.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+LOCAL_AGGREGATION_TYPES = ("local_interpolation", "voxel_random_choice")
+
+
+def _chunks(total: int, per_row: int, budget: int = 1 << 23) -> list[tuple[int, int]]:
+    """(start, end) row ranges, each holding about ``budget`` elements of ``per_row`` each (bounds
+    the memory of the (queries, support) pair tensors)."""
+    step = max(1, budget // max(1, per_row))
+    return [(s, min(s + step, total)) for s in range(0, total, step)]
+
+
+def cube_pairs(centers: Tensor, points: Tensor, half: float) -> tuple[Tensor, Tensor]:
+    """Every (centre, point) pair with the point inside the axis-aligned cube of half-size
+    ``half`` around the centre (|dx|, |dy|, |dz| <= half, as OpenPCDet's cube test).
+
+    Points are hashed into cells of side ``2 * half``, so a cube overlaps at most 2 x 2 x 2 cells;
+    only the points of those cells are tested (no (M, N) temporary).
+
+    Args:
+        centers: (M, 3); points: (N, 3).
+    Returns:
+        (P,) centre index and (P,) point index of the pairs, by centre then point index.
+    """
+    empty = centers.new_zeros(0, dtype=torch.long)
+    if centers.shape[0] == 0 or points.shape[0] == 0:
+        return empty, empty
+    side = 2.0 * half
+    origin = torch.minimum(points.min(0).values, centers.min(0).values - half)
+    pc = torch.floor((points - origin) / side).long()                                # (N, 3)
+    dims = pc.max(0).values + 1
+    key = (pc[:, 0] * dims[1] + pc[:, 1]) * dims[2] + pc[:, 2]
+    sorted_key, order = torch.sort(key, stable=True)
+    corner = torch.floor((centers - half - origin) / side).long()                     # (M, 3)
+    shift = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], device=centers.device)
+    cells = corner[:, None, :] + shift[None]                                          # (M, 8, 3)
+    inside = ((cells >= 0) & (cells < dims)).all(-1)
+    ckey = ((cells[..., 0] * dims[1] + cells[..., 1]) * dims[2] + cells[..., 2]).reshape(-1)
+    lo = torch.searchsorted(sorted_key, ckey, side="left")
+    cnt = (torch.searchsorted(sorted_key, ckey, side="right") - lo) * inside.reshape(-1)
+    total = int(cnt.sum())
+    if total == 0:
+        return empty, empty
+    slot = torch.repeat_interleave(torch.arange(cnt.numel(), device=centers.device), cnt)
+    within = torch.arange(total, device=centers.device) - torch.repeat_interleave(cnt.cumsum(0) - cnt, cnt)
+    qi, pj = slot // 8, order[lo[slot] + within]
+    keep = ((points[pj] - centers[qi]).abs() <= half).all(-1)
+    qi, pj = qi[keep], pj[keep]
+    # Order by centre, then point index (what the selection rules below rely on).
+    perm = torch.sort(qi * points.shape[0] + pj).indices
+    return qi[perm], pj[perm]
+
+
+def cube_neighbors(centers: Tensor, points: Tensor, half: float, max_neighbors: int = 1000) -> tuple[Tensor, Tensor]:
+    """The support points inside the cube of half-size ``half`` around each centre, nearest first.
+
+    Args:
+        centers: (M, 3); points: (N, 3).
+    Returns:
+        idx (M, K) int64 into ``points``, valid (M, K) bool, with K = min(max_neighbors, the
+        largest count over the centres) (K = 0 when no centre has a neighbour).
+    """
+    M = centers.shape[0]
+    qi, pj = cube_pairs(centers, points, half)
+    if qi.numel() == 0:
+        return centers.new_zeros((M, 0), dtype=torch.long), centers.new_zeros((M, 0), dtype=torch.bool)
+    d2 = ((points[pj] - centers[qi]) ** 2).sum(-1)
+    by_dist = torch.sort(d2, stable=True).indices
+    by_centre = by_dist[torch.sort(qi[by_dist], stable=True).indices]               # centre, then distance
+    qi, pj = qi[by_centre], pj[by_centre]
+    count = torch.bincount(qi, minlength=M)
+    rank = torch.arange(qi.numel(), device=qi.device) - (count.cumsum(0) - count)[qi]
+    k = min(int(max_neighbors), int(count.max()))
+    keep = rank < k
+    idx = torch.zeros((M, k), dtype=torch.long, device=centers.device)
+    valid = torch.zeros((M, k), dtype=torch.bool, device=centers.device)
+    idx[qi[keep], rank[keep]] = pj[keep]
+    valid[qi[keep], rank[keep]] = True
+    return idx, valid
+
+
+def sub_voxel_centres(num_voxels: Sequence[int], radius: float, device: torch.device | str = "cpu") -> Tensor:
+    """(T, 3) offsets of the sub-voxel centres of a cube of half-size ``radius``, x-major then y
+    then z (the order of OpenPCDet's ``get_dense_voxels_by_center``, ``meshgrid`` 'ij')."""
+    axes = [(-radius + radius / n) + torch.arange(n, device=device, dtype=torch.float32) * (2 * radius / n)
+            for n in num_voxels]
+    gx, gy, gz = torch.meshgrid(*axes, indexing="ij")
+    return torch.stack([gx.reshape(-1), gy.reshape(-1), gz.reshape(-1)], dim=1)
+
+
+def local_interpolation(query: Tensor, support: Tensor, features: Tensor, num_voxels: Sequence[int],
+                        radius: float, distance_multiplier: float = 2.0, max_neighbors: int = 1000) -> Tensor:
+    """One frame's local-interpolation vectors.
+
+    Args:
+        query: (M, 3); support: (N, 3); features: (N, C).
+    Returns:
+        (M, T, C + 9): per sub-voxel the interpolated feature, then the three offsets.
+    """
+    offsets = sub_voxel_centres(num_voxels, radius, query.device)                  # (T, 3)
+    T, C = offsets.shape[0], features.shape[1]
+    out = features.new_zeros((query.shape[0], T, C + 9))
+    idx, valid = cube_neighbors(query, support, radius * distance_multiplier, max_neighbors)
+    K = idx.shape[1]
+    if K == 0:
+        return out
+    for s, e in _chunks(query.shape[0], T * K * 3):
+        centres = query[s:e, None, :] + offsets[None]                               # (m, T, 3)
+        cand = support[idx[s:e]]                                                    # (m, K, 3)
+        d2 = sum((centres[:, :, None, a] - cand[:, None, :, a]) ** 2 for a in range(3))   # (m, T, K)
+        d2 = d2.masked_fill(~valid[s:e, None, :], float("inf"))
+        best, pos = d2.topk(min(3, K), dim=2, largest=False, sorted=True)
+        if K < 3:
+            pad = 3 - K
+            best = torch.cat([best, best[..., :1].expand(-1, -1, pad)], dim=2)
+            pos = torch.cat([pos, pos[..., :1].expand(-1, -1, pad)], dim=2)
+        # A missing 2nd / 3rd neighbour repeats the 1st, as OpenPCDet's kernel does.
+        missing = torch.isinf(best)
+        best = torch.where(missing, best[..., :1], best)
+        pos = torch.where(missing, pos[..., :1], pos)
+        nn_idx = idx[s:e].gather(1, pos.reshape(e - s, -1)).view(e - s, T, 3)        # (m, T, 3)
+        empty = torch.isinf(best[..., 0])                                            # no neighbour
+        dist = best.clamp(max=1e30).sqrt()
+        recip = 1.0 / (dist + 1e-8)
+        weight = recip / recip.sum(-1, keepdim=True).clamp(min=1e-8)
+        interp = (features[nn_idx] * weight[..., None]).sum(2)                        # (m, T, C)
+        local = (centres[:, :, None, :] - support[nn_idx]).reshape(e - s, T, 9)
+        vec = torch.cat([interp, local], dim=-1)
+        out[s:e] = vec.masked_fill(empty[..., None], 0.0)
+    return out
+
+
+def voxel_random_choice(query: Tensor, support: Tensor, features: Tensor, num_voxels: Sequence[int],
+                        radius: float) -> Tensor:
+    """One frame's voxel-query vectors.
+
+    Args:
+        query: (M, 3); support: (N, 3); features: (N, C).
+    Returns:
+        (M, T, 3 + C): per sub-voxel the offset (point - query) of its lowest-index support
+        point, then that point's features; zeros for an empty sub-voxel.
+    """
+    nx, ny, nz = num_voxels
+    T, C, N, M = nx * ny * nz, features.shape[1], support.shape[0], query.shape[0]
+    out = features.new_zeros((M * T, 3 + C))
+    qi, pj = cube_pairs(query, support, radius)
+    if qi.numel() == 0:
+        return out.view(M, T, 3 + C)
+    local = support[pj] - query[qi]                                                 # (P, 3)
+    size = support.new_tensor([2 * radius / nx, 2 * radius / ny, 2 * radius / nz])
+    cell = torch.floor((local + radius) / size).long()
+    # OpenPCDet clamps the combined index, not each axis (a point on the far face wraps).
+    sub = (cell[:, 0] * ny * nz + cell[:, 1] * nz + cell[:, 2]).clamp(0, T - 1)
+    slot = qi * T + sub
+    first = torch.full((M * T,), N, dtype=torch.long, device=support.device)
+    first.scatter_reduce_(0, slot, pj, reduce="amin", include_self=True)
+    hit = torch.nonzero(first < N).squeeze(1)
+    p = first[hit]
+    out[hit] = torch.cat([support[p] - query[hit // T], features[p]], dim=-1)
+    return out.view(M, T, 3 + C)
+
+
+def _conv_bn_relu(c_in: int, c_out: int, groups: int = 1) -> list[nn.Module]:
+    return [nn.Conv1d(c_in, c_out, 1, groups=groups, bias=False), nn.BatchNorm1d(c_out), nn.ReLU()]
+
+
+class VectorPool(nn.Module):
+    """One VectorPool group: (query, support, features) -> (M, post_mlps[-1]).
+
+    Args:
+        input_channels: C of the support features; ``num_reduced_channels`` must divide it.
+        num_local_voxel: (nx, ny, nz) sub-voxels; radius: R (OpenPCDet's MAX_NEIGHBOR_DISTANCE).
+        local_aggregation_type: ``local_interpolation`` or ``voxel_random_choice``.
+        num_channels_of_local_aggregation: channels per sub-voxel after the grouped conv.
+        post_mlps: widths of the 1x1 conv + BN + ReLU layers after it.
+    Module names (``separate_local_aggregation_layer``, ``post_mlps``) are OpenPCDet's, so its
+    weights load one to one.
+    """
+
+    def __init__(self, input_channels: int, num_local_voxel: Sequence[int], radius: float,
+                 local_aggregation_type: str = "local_interpolation", num_reduced_channels: int | None = None,
+                 num_channels_of_local_aggregation: int = 32, post_mlps: Sequence[int] = (128,),
+                 max_neighbors: int = 1000) -> None:
+        super().__init__()
+        if local_aggregation_type not in LOCAL_AGGREGATION_TYPES:
+            raise ValueError(f"local_aggregation_type={local_aggregation_type!r}: choose from {LOCAL_AGGREGATION_TYPES}")
+        self.reduced = int(num_reduced_channels or input_channels)
+        if input_channels % self.reduced:
+            raise ValueError(f"VectorPool: input_channels={input_channels} is not a multiple of "
+                             f"num_reduced_channels={self.reduced}")
+        self.num_local_voxel = [int(n) for n in num_local_voxel]
+        self.radius, self.kind, self.max_neighbors = float(radius), local_aggregation_type, int(max_neighbors)
+        self.total_voxels = self.num_local_voxel[0] * self.num_local_voxel[1] * self.num_local_voxel[2]
+        extra = 9 if local_aggregation_type == "local_interpolation" else 3
+        c_in = (self.reduced + extra) * self.total_voxels
+        c_out = self.total_voxels * num_channels_of_local_aggregation
+        self.separate_local_aggregation_layer = nn.Sequential(*_conv_bn_relu(c_in, c_out, self.total_voxels))
+        layers: list[nn.Module] = []
+        for c in post_mlps:
+            layers += _conv_bn_relu(c_out, c)
+            c_out = c
+        self.post_mlps = nn.Sequential(*layers)
+        self.out_channels = c_out
+        for m in self.modules():
+            if isinstance(m, nn.Conv1d):
+                nn.init.kaiming_normal_(m.weight)
+
+    def vectors(self, query: Tensor, support: Tensor, features: Tensor) -> Tensor:
+        """One frame: (M, T * (C_red + 9 or 3)) vectors, sub-voxel major."""
+        feats = features.view(features.shape[0], features.shape[1] // self.reduced, self.reduced).sum(1)
+        if self.kind == "local_interpolation":
+            vec = local_interpolation(query, support, feats, self.num_local_voxel, self.radius,
+                                      max_neighbors=self.max_neighbors)
+        else:
+            vec = voxel_random_choice(query, support, feats, self.num_local_voxel, self.radius)
+        return vec.reshape(query.shape[0], -1)
+
+    def forward(self, query: Sequence[Tensor], support: Sequence[Tensor], features: Sequence[Tensor]) -> Tensor:
+        """Per-frame lists of query (M_b, 3), support (N_b, 3), features (N_b, C) -> (sum M_b, C_out)."""
+        vec = torch.cat([self.vectors(q, s, f) for q, s, f in zip(query, support, features)])
+        x = self.separate_local_aggregation_layer(vec.t()[None])
+        return self.post_mlps(x)[0].t()
+
+
+class VectorPoolMSG(nn.Module):
+    """Several :class:`VectorPool` groups (``layer_0``, ``layer_1``, ...), their outputs and the
+    query xyz concatenated, then ``msg_post_mlps`` (OpenPCDet's ``VectorPoolAggregationModuleMSG``).
+
+    Args:
+        input_channels: C of the support features.
+        groups: per group the :class:`VectorPool` keywords (``num_local_voxel``, ``radius``,
+            ``post_mlps``); the shared ones (aggregation type, reduced channels, ...) are given here.
+        msg_post_mlps: widths after the concatenation; ``out_channels`` is the last.
+    """
+
+    def __init__(self, input_channels: int, groups: Sequence[dict], msg_post_mlps: Sequence[int] = (128,),
+                 local_aggregation_type: str = "local_interpolation", num_reduced_channels: int | None = None,
+                 num_channels_of_local_aggregation: int = 32, max_neighbors: int = 1000) -> None:
+        super().__init__()
+        if not groups:
+            raise ValueError("VectorPoolMSG needs at least one group")
+        self.num_groups = len(groups)
+        c = 3
+        for k, g in enumerate(groups):
+            layer = VectorPool(input_channels, g["num_local_voxel"], g["radius"], local_aggregation_type,
+                               num_reduced_channels, num_channels_of_local_aggregation, g["post_mlps"], max_neighbors)
+            self.add_module(f"layer_{k}", layer)
+            c += layer.out_channels
+        layers: list[nn.Module] = []
+        for w in msg_post_mlps:
+            layers += _conv_bn_relu(c, w)
+            c = w
+        self.msg_post_mlps = nn.Sequential(*layers)
+        self.out_channels = c
+
+    def forward(self, query: Sequence[Tensor], support: Sequence[Tensor], features: Sequence[Tensor]) -> Tensor:
+        """Per-frame lists (see :meth:`VectorPool.forward`) -> (sum M_b, out_channels)."""
+        parts = [getattr(self, f"layer_{k}")(query, support, features) for k in range(self.num_groups)]
+        x = torch.cat([torch.cat(list(query)), *parts], dim=1)          # xyz first, as OpenPCDet
+        return self.msg_post_mlps(x.t()[None])[0].t()

@@ -1,0 +1,314 @@
+"""PV-RCNN++ (models/pv_rcnn_pp): VectorPool, SPC keypoints and the keypoint head against direct
+loop references; the configs; a training step, prediction and an overfit of two tiny frames; the
+OpenPCDet key mapping; one tiny training through the loop."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from bench import api
+from models.build import build_detector, compose_model
+from models.pointpillars.openpcdet import CheckpointMismatchError
+from models.pv_rcnn_pp.detector import PVRCNNPlusPlus
+from models.pv_rcnn_pp.keypoints import KeypointForegroundHead, Keypoints, bilinear_bev, points_near_rois, sector_fps
+from models.pv_rcnn_pp.openpcdet import check_against, map_openpcdet_state_dict
+from models.pv_rcnn_pp.vector_pool import cube_neighbors, local_interpolation, sub_voxel_centres, voxel_random_choice
+from models.two_stage.ops import farthest_point_sample
+from models.types import FramePredictions
+
+SMALL = ["model.point_cloud_range=[0.0,-12.8,-3.0,25.6,12.8,1.0]"]
+TINY = SMALL + ["model.num_keypoints=64", "model.detector.proposals.pre_nms_top_n_train=100",
+                "model.detector.proposals.post_nms_top_n_train=24", "model.detector.proposals.pre_nms_top_n_test=60",
+                "model.detector.proposals.post_nms_top_n_test=12", "model.detector.roi_head.target_sampler.roi_per_image=12"]
+
+
+# -- VectorPool against loops ------------------------------------------------------------------------------
+def _ref_local_interpolation(q, s, f, nv, radius):
+    """OpenPCDet's two-step kernel, point by point: neighbours in the 2R cube, 3-NN per sub-voxel centre."""
+    off = sub_voxel_centres(nv, radius)
+    out = torch.zeros(len(q), len(off), f.shape[1] + 9)
+    for i in range(len(q)):
+        nb = [j for j in range(len(s)) if float((s[j] - q[i]).abs().max()) <= 2 * radius]
+        if not nb:
+            continue
+        for t in range(len(off)):
+            c = q[i] + off[t]
+            d = sorted((float(((c - s[j]) ** 2).sum()), j) for j in nb)[:3]
+            d += [d[0]] * (3 - len(d))
+            w = torch.tensor([1 / (math.sqrt(x) + 1e-8) for x, _ in d])
+            w = w / w.sum()
+            out[i, t] = torch.cat([sum(w[k] * f[d[k][1]] for k in range(3)), torch.cat([c - s[j] for _, j in d])])
+    return out
+
+
+def _ref_voxel_random_choice(q, s, f, nv, radius):
+    """OpenPCDet's vector_pool_kernel_stack with pooling_type 1: first point (index order) per sub-voxel."""
+    nx, ny, nz = nv
+    T = nx * ny * nz
+    out = torch.zeros(len(q), T, 3 + f.shape[1])
+    for i in range(len(q)):
+        filled = set()
+        for j in range(len(s)):
+            loc = s[j] - q[i]
+            if bool((loc.abs() > radius).any()):
+                continue
+            g = [math.floor((float(loc[a]) + radius) / (2 * radius / nv[a])) for a in range(3)]
+            gi = min(max(g[0] * ny * nz + g[1] * nz + g[2], 0), T - 1)
+            if gi not in filled:
+                filled.add(gi)
+                out[i, gi] = torch.cat([loc, f[j]])
+    return out
+
+
+def _cloud(n: int, seed: int, scale: float = 4.0) -> torch.Tensor:
+    return torch.rand(n, 3, generator=torch.Generator().manual_seed(seed)) * scale
+
+
+@pytest.mark.parametrize("radius", [0.15, 0.4])
+def test_local_interpolation_matches_the_kernel_loop(radius):
+    q, s = _cloud(30, 0), _cloud(300, 1)
+    f = torch.randn(300, 4, generator=torch.Generator().manual_seed(2))
+    got = local_interpolation(q, s, f, [3, 3, 3], radius)
+    want = _ref_local_interpolation(q, s, f, [3, 3, 3], radius)
+    assert got.shape == (30, 27, 13)
+    assert torch.allclose(got, want, atol=1e-5)
+    assert (got.abs().sum((1, 2)) == 0).any() == (want.abs().sum((1, 2)) == 0).any()
+
+
+def test_voxel_random_choice_matches_the_kernel_loop():
+    q, s = _cloud(40, 3), _cloud(250, 4)
+    f = torch.randn(250, 5, generator=torch.Generator().manual_seed(5))
+    got = voxel_random_choice(q, s, f, [3, 3, 3], 0.5)
+    assert torch.equal(got, _ref_voxel_random_choice(q, s, f, [3, 3, 3], 0.5))
+    assert (got.abs().sum(-1) > 0).any() and (got.abs().sum(-1) == 0).any()   # both filled and empty sub-voxels
+
+
+def test_cube_neighbors_are_the_nearest_inside_the_cube():
+    q, s = _cloud(25, 6), _cloud(400, 7)
+    idx, valid = cube_neighbors(q, s, 0.5, max_neighbors=5)
+    diff = s[None] - q[:, None]
+    inside = (diff.abs() <= 0.5).all(-1)
+    d2 = (diff ** 2).sum(-1).masked_fill(~inside, float("inf"))
+    ref_d, ref_i = d2.topk(5, dim=1, largest=False)
+    assert idx.shape == (25, 5)
+    assert torch.equal(valid, torch.isfinite(ref_d))
+    assert torch.equal(idx[valid], ref_i[valid])
+    assert cube_neighbors(q, s[:0], 0.5)[0].shape == (25, 0)
+
+
+# -- keypoints ---------------------------------------------------------------------------------------------
+def test_points_near_rois_and_sector_fps_follow_openpcdet():
+    pts = torch.cat([(torch.rand(500, 3, generator=torch.Generator().manual_seed(8)) - 0.5) * 40,
+                     torch.rand(500, 1)], 1)
+    rois = torch.tensor([[5.0, 5.0, 0.0, 4.0, 2.0, 1.5, 0.0], [-8.0, 3.0, 0.0, 1.0, 1.0, 1.0, 0.0]])
+    got = points_near_rois(pts, rois, 1.6)
+    for i in range(len(pts)):
+        d = (pts[i, :3] - rois[:, :3]).norm(dim=1)
+        k = int(d.argmin())
+        assert bool(got[i]) == bool(d[k] < (rois[k, 3:6] / 2).norm() + 1.6)
+    idx = sector_fps(pts, 100, 6)
+    sector = ((torch.atan2(pts[:, 1], pts[:, 0]) + math.pi) / (2 * math.pi / 6)).floor()
+    want = []
+    for k in range(6):
+        members = torch.nonzero(sector == k).squeeze(1)
+        take = min(len(members), math.ceil(len(members) / len(pts) * 100))
+        want.append(members[farthest_point_sample(pts[members], take)])
+    assert torch.equal(idx, torch.cat(want)) and 100 <= len(idx) <= 105
+
+
+def test_bilinear_bev_is_openpcdets_interpolation():
+    bev = torch.arange(2 * 4 * 5, dtype=torch.float32).view(2, 4, 5)
+    x, y = torch.tensor([0.0, 1.5, 3.25, 4.0]), torch.tensor([0.0, 2.5, 1.75, 3.0])
+    got = bilinear_bev(bev, x, y)
+    for k in range(len(x)):
+        x0, y0 = int(x[k]), int(y[k])
+        x1, y1 = min(x0 + 1, 4), min(y0 + 1, 3)
+        wa, wb = (x1 - x[k]) * (y1 - y[k]), (x1 - x[k]) * (y[k] - y0)
+        wc, wd = (x[k] - x0) * (y1 - y[k]), (x[k] - x0) * (y[k] - y0)
+        ref = bev[:, y0, x0] * wa + bev[:, y1, x0] * wb + bev[:, y0, x1] * wc + bev[:, y1, x1] * wd
+        assert torch.allclose(got[k], ref)
+    assert torch.allclose(got[0], bev[:, 0, 0]) and torch.allclose(got[1], bev[:, 2:4, 1:3].mean((1, 2)))
+
+
+def test_keypoint_targets_foreground_ignore_band_background():
+    head = KeypointForegroundHead(8, fc=(8,))
+    box = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    xyz = torch.tensor([[0.0, 0.0, 0.0], [2.05, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    kp = Keypoints(torch.tensor([0, 0, 0, 1]), xyz, torch.zeros(4, 8), torch.zeros(4, 8))
+    labels = head.targets(kp, [box, box[:0]])
+    assert labels.tolist() == [1, -1, 0, 0]
+    logits = torch.tensor([3.0, 0.0, -3.0, -3.0], requires_grad=True)
+    loss = head.loss(logits, labels)
+    loss.backward()
+    assert logits.grad[1] == 0 and loss > 0                       # the ignored keypoint has no loss
+
+
+# -- configs and the detector ----------------------------------------------------------------------------------
+def test_encoder_multi_scale_keeps_forward():
+    det = build_detector(compose_model("pv_rcnn_pp_cpu", SMALL)).eval()
+    pts = _frame(0)[0]
+    with torch.no_grad():
+        voxels = det.voxelizer([pts])
+        bev, stages = det.encoder.forward_multi_scale(voxels)
+        assert torch.equal(bev, det.encoder(voxels))
+    assert list(stages) == ["x_conv1", "x_conv2", "x_conv3", "x_conv4"]
+    assert [s.spatial_shape[1] for s in stages.values()] == [256, 128, 64, 32]
+
+
+def test_kitti_config_has_openpcdets_numbers():
+    cfg = compose_model("pv_rcnn_pp")
+    assert list(cfg.voxel_size) == [0.05, 0.05, 0.1] and list(cfg.point_cloud_range) == [0, -40, -3, 70.4, 40, 1]
+    det = build_detector(cfg)
+    assert isinstance(det, PVRCNNPlusPlus) and det.encoder.out_channels == 256
+    assert det.pfe.num_keypoints == 4096 and det.pfe.channels_before_fusion == 256 + 32 + 128 + 128
+    assert det.pfe.out_channels == 90 and det.roi_pool.out_channels == 128 and det.roi_pool.grid_size == 6
+    assert det.proposals.train_numbers == (9000, 512, 0.8) and det.proposals.test_numbers == (1024, 100, 0.7)
+    assert det.roi_head.target_sampler.roi_per_image == 128
+    assert det.roi_head.shared_fc_layer[0].weight.shape == (256, 128 * 216, 1)
+
+
+def _frame(seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A car-sized box of points on a ground carpet inside SMALL's range, and its label."""
+    g = torch.Generator().manual_seed(seed)
+    box = torch.tensor([[12.0 + 2 * seed, 2.0, -0.9, 3.9, 1.6, 1.56, 0.3]])
+    inside = (torch.rand(500, 3, generator=g) - 0.5) * box[0, 3:6]
+    c, s = torch.cos(box[0, 6]), torch.sin(box[0, 6])
+    obj = torch.stack([inside[:, 0] * c - inside[:, 1] * s, inside[:, 0] * s + inside[:, 1] * c, inside[:, 2]], 1) + box[0, :3]
+    ground = torch.rand(800, 3, generator=g) * torch.tensor([25.6, 25.6, 0.1]) + torch.tensor([0.0, -12.8, -1.7])
+    return torch.cat([torch.cat([obj, ground]), torch.rand(1300, 1, generator=g)], 1), box, torch.tensor([0])
+
+
+def test_training_step_and_prediction_shapes():
+    torch.manual_seed(0)
+    det = build_detector(compose_model("pv_rcnn_pp_cpu", TINY))
+    frames = [_frame(s) for s in (0, 1)]
+    det.train()
+    out = det.loss([f[0] for f in frames], [f[1] for f in frames], [f[2] for f in frames])
+    assert {"loss", "loss_rpn", "loss_point", "loss_rcnn"} <= set(out) and torch.isfinite(out["loss"])
+    assert torch.allclose(out["loss"], out["loss_rpn"] + out["loss_point"] + out["loss_rcnn"])
+    out["loss"].backward()
+    for part in (det.encoder, det.head, det.pfe, det.point_head, det.roi_pool, det.roi_head):
+        assert sum(p.grad.abs().sum() for p in part.parameters() if p.grad is not None) > 0, type(part).__name__
+    det.eval()
+    preds, rois = det.predict_with_proposals([frames[0][0], torch.zeros(0, 4)])   # an empty cloud in the batch
+    assert len(preds) == 2 and all(isinstance(p, FramePredictions) for p in preds)
+    assert rois.boxes.shape == (2, 12, 7) and rois.valid.shape == (2, 12)
+    assert len(preds[0].candidates.boxes) == int(rois.valid[0].sum()) and preds[0].detections.boxes.shape[1] == 7
+    assert len(preds[1].detections.boxes) == 0 or preds[1].detections.scores.max() <= 1
+
+
+def test_overfits_two_tiny_frames():
+    torch.manual_seed(0)
+    det = build_detector(compose_model("pv_rcnn_pp_cpu", TINY + ["model.detector.roi_head.dropout=0.0"]))
+    frames = [_frame(s) for s in (0, 1)]
+    args = ([f[0] for f in frames], [f[1] for f in frames], [f[2] for f in frames])
+    opt = torch.optim.Adam(det.parameters(), lr=3e-3)
+    det.train()
+    history = []
+    for _ in range(12):
+        opt.zero_grad()
+        out = det.loss(*args)
+        out["loss"].backward()
+        opt.step()
+        history.append({k: float(out[k]) for k in ("loss", "loss_rpn", "loss_point")})
+    assert history[-1]["loss"] < 0.5 * history[0]["loss"], history
+    assert history[-1]["loss_point"] < history[0]["loss_point"], history
+
+
+# -- OpenPCDet key mapping ---------------------------------------------------------------------------------------
+def _bn(prefix: str, c: int) -> dict[str, tuple]:
+    return {f"{prefix}.weight": (c,), f"{prefix}.bias": (c,), f"{prefix}.running_mean": (c,),
+            f"{prefix}.running_var": (c,), f"{prefix}.num_batches_tracked": ()}
+
+
+def _openpcdet_vector_pool_msg(prefix: str, c_in: int, reduced: int, extra: int, groups, msg: int) -> dict[str, tuple]:
+    """Keys and shapes of pointnet2_stack_modules.VectorPoolAggregationModuleMSG, from its constructor:
+    per group a grouped Conv1d ((reduced + extra) * T -> T * 32, groups=T), BN, then POST_MLPS."""
+    keys: dict[str, tuple] = {}
+    c_msg = 3
+    for k, (t, posts) in enumerate(groups):
+        p = f"{prefix}.layer_{k}"
+        keys[f"{p}.separate_local_aggregation_layer.0.weight"] = (t * 32, reduced + extra, 1)
+        keys.update(_bn(f"{p}.separate_local_aggregation_layer.1", t * 32))
+        c = t * 32
+        for j, w in enumerate(posts):
+            keys[f"{p}.post_mlps.{3 * j}.weight"] = (w, c, 1)
+            keys.update(_bn(f"{p}.post_mlps.{3 * j + 1}", w))
+            c = w
+        c_msg += c
+    keys[f"{prefix}.msg_post_mlps.0.weight"] = (msg, c_msg, 1)
+    keys.update(_bn(f"{prefix}.msg_post_mlps.1", msg))
+    return keys
+
+
+def _openpcdet_pv_rcnn_pp_keys(det: PVRCNNPlusPlus) -> dict[str, tuple]:
+    """The KITTI PV-RCNN++ state-dict keys OpenPCDet's modules create (from their constructors in
+    center_head.py, voxel_set_abstraction.py, pointnet2_modules.py, point_head_template.py,
+    pvrcnn_head.py / roi_head_template.py). The sparse middle and the RPN keep OpenPCDet's layout
+    below the prefix (shared with the PointPillars / SECOND mappings), so they are listed from ours."""
+    keys = {"global_step": ()}
+    for k, v in det.encoder.state_dict().items():
+        keys[f"backbone_3d.{k}"] = tuple(v.shape)
+    for k, v in det.backbone.state_dict().items():
+        keys[f"backbone_2d.{k}"] = tuple(v.shape)
+    keys["dense_head.shared_conv.0.weight"], keys["dense_head.shared_conv.0.bias"] = (64, 512, 3, 3), (64,)
+    keys.update(_bn("dense_head.shared_conv.1", 64))
+    for name, out in (("center", 2), ("center_z", 1), ("dim", 3), ("rot", 2), ("hm", 3)):
+        p = f"dense_head.heads_list.0.{name}"
+        keys[f"{p}.0.0.weight"], keys[f"{p}.0.0.bias"] = (64, 64, 3, 3), (64,)
+        keys.update(_bn(f"{p}.0.1", 64))
+        keys[f"{p}.1.weight"], keys[f"{p}.1.bias"] = (out, 64, 3, 3), (out,)
+    keys.update(_openpcdet_vector_pool_msg("pfe.SA_rawpoints", 1, 1, 9, [(8, (32, 32)), (27, (32, 32))], 32))
+    for i in range(2):
+        keys.update(_openpcdet_vector_pool_msg(f"pfe.SA_layers.{i}", 64, 32, 9, [(27, (64, 64))] * 2, 128))
+    keys["pfe.vsa_point_feature_fusion.0.weight"] = (90, 544)
+    keys.update(_bn("pfe.vsa_point_feature_fusion.1", 90))
+    keys["point_head.cls_layers.0.weight"], keys["point_head.cls_layers.3.weight"] = (256, 544), (256, 256)
+    keys.update(_bn("point_head.cls_layers.1", 256)), keys.update(_bn("point_head.cls_layers.4", 256))
+    keys["point_head.cls_layers.6.weight"], keys["point_head.cls_layers.6.bias"] = (1, 256), (1,)
+    keys.update(_openpcdet_vector_pool_msg("roi_head.roi_grid_pool_layer", 90, 30, 3, [(27, (64, 64))] * 2, 128))
+    # SHARED_FC: Conv1d, BN, ReLU, Dropout (between layers), Conv1d, BN, ReLU
+    keys["roi_head.shared_fc_layer.0.weight"], keys["roi_head.shared_fc_layer.4.weight"] = (256, 216 * 128, 1), (256, 256, 1)
+    keys.update(_bn("roi_head.shared_fc_layer.1", 256)), keys.update(_bn("roi_head.shared_fc_layer.5", 256))
+    # make_fc_layers: Conv1d, BN, ReLU, Dropout (after the first), Conv1d, BN, ReLU, Conv1d(bias)
+    for name, out in (("cls_layers", 1), ("reg_layers", 7)):
+        p = f"roi_head.{name}"
+        keys[f"{p}.0.weight"], keys[f"{p}.4.weight"] = (256, 256, 1), (256, 256, 1)
+        keys.update(_bn(f"{p}.1", 256)), keys.update(_bn(f"{p}.5", 256))
+        keys[f"{p}.7.weight"], keys[f"{p}.7.bias"] = (out, 256, 1), (out,)
+    return keys
+
+
+def test_openpcdet_key_mapping_covers_every_key_with_its_shape():
+    det = build_detector(compose_model("pv_rcnn_pp"))
+    g = torch.Generator().manual_seed(0)
+    state = {k: torch.randn(shape, generator=g) if shape else torch.tensor(7)
+             for k, shape in _openpcdet_pv_rcnn_pp_keys(det).items()}
+    mapped, unknown = map_openpcdet_state_dict(state)
+    assert unknown == []
+    check_against(det, mapped, unknown)                                   # no missing / extra / mis-shaped key
+    det.load_state_dict(mapped, strict=True)
+    assert torch.equal(det.head.hm[3].weight, state["dense_head.heads_list.0.hm.1.weight"])
+    assert torch.equal(det.pfe.sa_layers["x_conv4"].layer_1.post_mlps[0].weight,
+                       state["pfe.SA_layers.1.layer_1.post_mlps.0.weight"])
+    state["roi_head.extra.weight"] = torch.zeros(1)
+    state["pfe.vsa_point_feature_fusion.0.weight"] = torch.zeros(90, 543)
+    mapped, unknown = map_openpcdet_state_dict(state)
+    with pytest.raises(CheckpointMismatchError, match=r"roi_head\.extra\.weight.*pfe\.fusion\.0\.weight: checkpoint \(90, 543\)"):
+        check_against(det, mapped, unknown)
+
+
+# -- through the loop ----------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_trains_through_the_loop(tmp_path):
+    run = api.train(["model=pv_rcnn_pp_cpu", "train=smoke", "dataset=synth_tiny", f"data_dir={tmp_path / 'data'}",
+                     f"results_dir={tmp_path / 'results'}", "threads=1", "train.epochs=1",
+                     "train.max_batches_per_epoch=2", "eval.max_frames=2", "eval.bootstrap=0",
+                     *TINY[1:]])
+    assert run.status == "completed", run.record.get("error")
+    rec = run.record
+    assert len(rec["train"]["loss_history"]) == 1 and rec["train"]["loss_history"][0] > 0
+    assert set(rec["ap"]["Car"]["3d"]["R40"]) == {"easy", "moderate", "hard"}
+    assert rec["speed"]["latency_ms"]["median"] > 0 and "roi_stage" in rec["speed"]["stages_ms"]
