@@ -90,6 +90,9 @@ class InferenceDetector(nn.Module):
         bad = sorted(set(bf16_stages) - set(BF16_STAGES))
         if bad:
             raise ValueError(f"bf16_stages={list(bf16_stages)}: unknown {bad}; choose from {list(BF16_STAGES)}")
+        if not isinstance(detector, Detector):
+            raise TypeError(f"InferenceDetector prepares a models.detector.Detector (voxelize -> encode -> backbone "
+                            f"-> head); {type(detector).__name__} is not one")
         self.bf16_stages = tuple(bf16_stages)
         det = copy.deepcopy(detector).eval()
         self.folded = fold_batchnorm(det) if fold_bn else 0

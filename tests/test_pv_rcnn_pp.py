@@ -18,6 +18,16 @@ from models.pv_rcnn_pp.vector_pool import cube_neighbors, local_interpolation, s
 from models.two_stage.ops import farthest_point_sample
 from models.types import FramePredictions
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One intra-op thread: these small tensors gain nothing from more, and on a shared 2-core
+    machine two threads per process oversubscribe it (a training step went from ~1 s to ~15 s)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 SMALL = ["model.point_cloud_range=[0.0,-12.8,-3.0,25.6,12.8,1.0]"]
 TINY = SMALL + ["model.num_keypoints=64", "model.detector.proposals.pre_nms_top_n_train=100",
                 "model.detector.proposals.post_nms_top_n_train=24", "model.detector.proposals.pre_nms_top_n_test=60",
@@ -305,8 +315,9 @@ def test_openpcdet_key_mapping_covers_every_key_with_its_shape():
 def test_trains_through_the_loop(tmp_path):
     run = api.train(["model=pv_rcnn_pp_cpu", "train=smoke", "dataset=synth_tiny", f"data_dir={tmp_path / 'data'}",
                      f"results_dir={tmp_path / 'results'}", "threads=1", "train.epochs=1",
+                     "run_name=pv_rcnn_pp_tiny",
                      "train.max_batches_per_epoch=2", "eval.max_frames=2", "eval.bootstrap=0",
-                     *TINY[1:]])
+                     *TINY])
     assert run.status == "completed", run.record.get("error")
     rec = run.record
     assert len(rec["train"]["loss_history"]) == 1 and rec["train"]["loss_history"][0] > 0

@@ -39,6 +39,7 @@ from bench.synth.generate import simulate_frame
 from bench.synth.semantic import detection_classes, semantic_labels
 from bench.synth.sensors import get_sensor
 from models.build import build_detector
+from models.detector import Detector
 from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
 
 log = logging.getLogger("bench.profile")
@@ -101,7 +102,8 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
     runner: torch.nn.Module = model
     if runtime != "torch":
         runner = runtime_runner(cfg, runtime, model, clouds[0], out_dir, calibration=clouds)
-    elif cfg.fast_path or cfg.precision != "fp32":
+    elif cfg.precision != "fp32" or (cfg.fast_path and isinstance(model, Detector)):
+        # The fast path folds a one-stage Detector's stages; another topology (PV-RCNN++) is timed as built.
         runner = InferenceDetector(model, precision=cfg.precision,
                                    bf16_stages=tuple(cfg.get("bf16_stages", DEFAULT_BF16_STAGES)))
     with PeakMemory(device) as mem:

@@ -9,7 +9,8 @@ on CUDA; a no-op on CPU) so the clock measures finished work. Two passes:
   ``fps = 1000 / median``;
 * by stage: voxelize (``detector.voxelizer``), encode (``encoder``), backbone, head (``head``
   forward) and postprocess (``head.decode`` + ``postprocess``: top-K, NMS), each closed by a
-  synchronisation -> ``stages_ms`` medians. A :class:`models.inference.InferenceDetector` (BN
+  synchronisation -> ``stages_ms`` medians. A detector of another topology (two-stage: PV-RCNN++)
+  names its own stages with ``profile_stages()`` ((name, fn) pairs run as a chain). A :class:`models.inference.InferenceDetector` (BN
   folding, channels-last, optional bf16) is timed through its own stage methods
   (``fast_path: true`` in the block). The stage medians add up to about the end-to-end
   median (the extra synchronisations cost a little on CUDA).
@@ -76,7 +77,23 @@ def _stages(detector: nn.Module) -> tuple[Callable, Callable, Callable, Callable
     return (detector.voxelizer, detector.encoder, detector.backbone, detector.head, detector, contextlib.nullcontext)
 
 
+def _pipeline_times(stages: Sequence[tuple[str, Callable[[Any], Any]]], points: Tensor,
+                    device: str) -> dict[str, float]:
+    """Times of a detector's own ``profile_stages()`` (name, fn) chain: the first fn takes the
+    batch ``[points]``, each next one the previous output (a two-stage detector's stages)."""
+    x: Any = [points]
+    times = {}
+    for name, fn in stages:
+        t0 = time.perf_counter()
+        x = fn(x)
+        _sync(device)
+        times[name] = (time.perf_counter() - t0) * 1e3
+    return times
+
+
 def _stage_times(detector: nn.Module, points: Tensor, device: str) -> dict[str, float]:
+    if hasattr(detector, "profile_stages"):
+        return _pipeline_times(detector.profile_stages(), points, device)
     voxelize, encode, backbone, head, inner, autocast = _stages(detector)
     marks = [time.perf_counter()]
 
