@@ -18,6 +18,7 @@ from models.pv_rcnn_pp.vector_pool import cube_neighbors, local_interpolation, s
 from models.two_stage.ops import farthest_point_sample
 from models.types import FramePredictions
 
+
 @pytest.fixture(autouse=True)
 def one_thread():
     """One intra-op thread: these small tensors gain nothing from more, and on a shared 2-core
@@ -323,3 +324,4 @@ def test_trains_through_the_loop(tmp_path):
     assert len(rec["train"]["loss_history"]) == 1 and rec["train"]["loss_history"][0] > 0
     assert set(rec["ap"]["Car"]["3d"]["R40"]) == {"easy", "moderate", "hard"}
     assert rec["speed"]["latency_ms"]["median"] > 0 and "roi_stage" in rec["speed"]["stages_ms"]
+    assert "rois" in rec["recall"] and "pre_nms" in rec["recall"]        # recall against the number of RoIs
