@@ -208,6 +208,8 @@ def test_training_step_and_prediction_shapes():
     assert rois.boxes.shape == (2, 12, 7) and rois.valid.shape == (2, 12)
     assert len(preds[0].candidates.boxes) == int(rois.valid[0].sum()) and preds[0].detections.boxes.shape[1] == 7
     assert len(preds[1].detections.boxes) == 0 or preds[1].detections.scores.max() <= 1
+    empty = det.predict([torch.zeros(0, 4)])                      # no voxel in the whole batch
+    assert len(empty) == 1 and empty[0].detections.boxes.shape[1] == 7
 
 
 def test_overfits_two_tiny_frames():

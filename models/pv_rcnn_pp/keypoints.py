@@ -183,6 +183,9 @@ class VoxelSetAbstraction(nn.Module):
         for b, (pts, r) in enumerate(zip(points, rois)):
             if src == "raw_points":
                 p, f = pts[:, :3], pts[:, 3:]
+            elif src not in sparse:   # a batch without a voxel: the encoder returns no stages
+                p = pts.new_zeros((0, 3))
+                f = pts.new_zeros((0, self.sa_layers[src].input_channels))
             else:
                 stage = sparse[src]
                 mine = stage.coords[:, 0] == b

@@ -270,7 +270,7 @@ class VectorPoolMSG(nn.Module):
         super().__init__()
         if not groups:
             raise ValueError("VectorPoolMSG needs at least one group")
-        self.num_groups = len(groups)
+        self.num_groups, self.input_channels = len(groups), int(input_channels)
         c = 3
         for k, g in enumerate(groups):
             layer = VectorPool(input_channels, g["num_local_voxel"], g["radius"], local_aggregation_type,
