@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from bench import api
+from bench.loop.checkpoint import load_weights
 from models.build import build_detector, compose_model
 from models.pointpillars.openpcdet import CheckpointMismatchError
 from models.pv_rcnn_pp.detector import PVRCNNPlusPlus
@@ -294,7 +295,7 @@ def _openpcdet_pv_rcnn_pp_keys(det: PVRCNNPlusPlus) -> dict[str, tuple]:
     return keys
 
 
-def test_openpcdet_key_mapping_covers_every_key_with_its_shape():
+def test_openpcdet_key_mapping_covers_every_key_with_its_shape(tmp_path):
     det = build_detector(compose_model("pv_rcnn_pp"))
     g = torch.Generator().manual_seed(0)
     state = {k: torch.randn(shape, generator=g) if shape else torch.tensor(7)
@@ -306,6 +307,11 @@ def test_openpcdet_key_mapping_covers_every_key_with_its_shape():
     assert torch.equal(det.head.hm[3].weight, state["dense_head.heads_list.0.hm.1.weight"])
     assert torch.equal(det.pfe.sa_layers["x_conv4"].layer_1.post_mlps[0].weight,
                        state["pfe.SA_layers.1.layer_1.post_mlps.0.weight"])
+    ckpt = tmp_path / "openpcdet.pth"                                    # an OpenPCDet checkpoint file
+    torch.save({"model_state": state, "epoch": 1}, ckpt)
+    fresh = build_detector(compose_model("pv_rcnn_pp"))
+    assert load_weights(fresh, ckpt).endswith("(OpenPCDet)")
+    assert torch.equal(fresh.roi_head.reg_layers[7].weight, state["roi_head.reg_layers.7.weight"])
     state["roi_head.extra.weight"] = torch.zeros(1)
     state["pfe.vsa_point_feature_fusion.0.weight"] = torch.zeros(90, 543)
     mapped, unknown = map_openpcdet_state_dict(state)

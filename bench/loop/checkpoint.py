@@ -27,6 +27,8 @@ import torch
 
 from bench.io_atomic import atomic_torch_save, atomic_write_json
 from models.pointpillars import load_openpcdet
+from models.pv_rcnn_pp.detector import PVRCNNPlusPlus
+from models.pv_rcnn_pp.openpcdet import load_openpcdet_into
 
 log = logging.getLogger(__name__)
 
@@ -129,11 +131,15 @@ def resolve(path: str | Path) -> Path:
 def load_weights(model: torch.nn.Module, path: str | Path) -> str:
     """Load the weights of checkpoint ``path`` (see :func:`resolve`) into ``model`` strictly.
 
-    OpenPCDet checkpoints (``model_state``) of PointPillars go through
-    :func:`models.pointpillars.load_openpcdet`'s key mapping. Returns a description of the source.
+    OpenPCDet checkpoints (``model_state``) go through a key mapping: PV-RCNN++'s
+    (:func:`models.pv_rcnn_pp.openpcdet.load_openpcdet_into`) for that detector, PointPillars'
+    (:func:`models.pointpillars.load_openpcdet`) otherwise. Returns a description of the source.
     """
     file = resolve(path)
     obj = torch.load(file, map_location="cpu", weights_only=False)
+    if isinstance(obj, dict) and "model_state" in obj and isinstance(model, PVRCNNPlusPlus):
+        load_openpcdet_into(model, obj)
+        return f"{file} (OpenPCDet)"
     if isinstance(obj, dict) and "model_state" in obj:
         model.load_state_dict(load_openpcdet(obj).state_dict())
         return f"{file} (OpenPCDet)"

@@ -101,6 +101,16 @@ def check_against(model: PVRCNNPlusPlus, mapped: Mapping[str, Tensor], unknown: 
         raise CheckpointMismatchError(f"OpenPCDet checkpoint does not match model={model.name}: " + " | ".join(parts))
 
 
+def load_openpcdet_into(model: PVRCNNPlusPlus, path_or_state_dict: str | os.PathLike | Mapping[str, Any],
+                        weights_only: bool = True) -> PVRCNNPlusPlus:
+    """Load an OpenPCDet PV-RCNN++ checkpoint into an already built ``model`` (strict, after
+    :func:`check_against`); returns it."""
+    mapped, unknown = map_openpcdet_state_dict(_read_state(path_or_state_dict, weights_only))
+    check_against(model, mapped, unknown)
+    model.load_state_dict(mapped, strict=True)
+    return model
+
+
 def load_openpcdet(path_or_state_dict: str | os.PathLike | Mapping[str, Any], weights_only: bool = True,
                    overrides: list[str] | None = None) -> PVRCNNPlusPlus:
     """Build ``model=pv_rcnn_pp`` from an OpenPCDet PV-RCNN++ checkpoint (KITTI config), in eval mode.
@@ -112,9 +122,5 @@ def load_openpcdet(path_or_state_dict: str | os.PathLike | Mapping[str, Any], we
     Raises:
         CheckpointMismatchError: listing unexpected, missing and mis-shaped keys.
     """
-    state = _read_state(path_or_state_dict, weights_only)
     model = build_detector(compose_model("pv_rcnn_pp", overrides))
-    mapped, unknown = map_openpcdet_state_dict(state)
-    check_against(model, mapped, unknown)
-    model.load_state_dict(mapped, strict=True)
-    return model.eval()
+    return load_openpcdet_into(model, path_or_state_dict, weights_only).eval()
