@@ -19,16 +19,9 @@ from models.pv_rcnn_pp.vector_pool import cube_neighbors, local_interpolation, s
 from models.two_stage.ops import farthest_point_sample
 from models.types import FramePredictions
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One intra-op thread: these small tensors gain nothing from more, and on a shared 2-core
-    machine two threads per process oversubscribe it (a training step went from ~1 s to ~15 s)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
+# One intra-op thread (conftest's ``one_thread``): these small tensors gain nothing from more, and on
+# the shared 2-core machine two threads per process oversubscribe it (a step went from ~1 s to ~15 s).
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 SMALL = ["model.point_cloud_range=[0.0,-12.8,-3.0,25.6,12.8,1.0]"]
 TINY = SMALL + ["model.num_keypoints=64", "model.detector.proposals.pre_nms_top_n_train=100",
@@ -221,14 +214,15 @@ def test_overfits_two_tiny_frames():
     opt = torch.optim.Adam(det.parameters(), lr=3e-3)
     det.train()
     history = []
-    for _ in range(12):
+    for _ in range(8):
         opt.zero_grad()
         out = det.loss(*args)
         out["loss"].backward()
         opt.step()
-        history.append({k: float(out[k]) for k in ("loss", "loss_rpn", "loss_point")})
+        history.append({k: float(out[k]) for k in ("loss", "loss_rpn", "loss_point", "loss_rcnn")})
     assert history[-1]["loss"] < 0.5 * history[0]["loss"], history
-    assert history[-1]["loss_point"] < history[0]["loss_point"], history
+    assert history[-1]["loss_point"] < history[0]["loss_point"], history     # both second-stage parts learn too
+    assert history[-1]["loss_rcnn"] < 0.7 * history[0]["loss_rcnn"], history
 
 
 # -- OpenPCDet key mapping ---------------------------------------------------------------------------------------
