@@ -202,6 +202,8 @@ def test_training_step_and_prediction_shapes():
     assert rois.boxes.shape == (2, 12, 7) and rois.valid.shape == (2, 12)
     assert len(preds[0].candidates.boxes) == int(rois.valid[0].sum()) and preds[0].detections.boxes.shape[1] == 7
     assert len(preds[1].detections.boxes) == 0 or preds[1].detections.scores.max() <= 1
+    few, few_rois = det.predict_with_proposals([frames[0][0]], num_rois=5)   # refine only the first 5 RoIs
+    assert few_rois.boxes.shape == (1, 5, 7) and len(few[0].detections.boxes) <= 5
     empty = det.predict([torch.zeros(0, 4)])                      # no voxel in the whole batch
     assert len(empty) == 1 and empty[0].detections.boxes.shape[1] == 7
 

@@ -108,11 +108,11 @@ class PVRCNNPlusPlus(nn.Module):
         sparse = {k: SparseStage(v.indices.long(), v.features) for k, v in stages.items()}
         return FirstStage(bev, sparse, self.head(self.backbone(bev)))
 
-    def propose(self, first: FirstStage) -> RoIs:
-        """The center head's candidates -> RoIs (NMS, top-N of the current mode)."""
+    def propose(self, first: FirstStage, num_rois: int | None = None) -> RoIs:
+        """The center head's candidates -> RoIs (NMS, top-N of the current mode, or ``num_rois``)."""
         # As many peaks as the proposal layer's pre-NMS count of the current mode.
         numbers = self.proposals.train_numbers if self.proposals.training else self.proposals.test_numbers
-        return self.proposals(self.head.decode(first.head, numbers[0]))
+        return self.proposals(self.head.decode(first.head, numbers[0]), num_rois=num_rois)
 
     def second_stage(self, points: Sequence[Tensor], first: FirstStage, rois: RoIs) -> SecondStage:
         """Keypoints around the RoIs, their features and foreground logits, RoI-grid pooling, RoI head."""
@@ -134,10 +134,11 @@ class PVRCNNPlusPlus(nn.Module):
         return boxes if len(boxes) else rois.boxes.new_zeros((1, 7))
 
     # -- the loop's interface -----------------------------------------------------------------
-    def forward(self, points: Sequence[Tensor]) -> SecondStage:
-        """Both stages on a batch of clouds (N_i, 4) (no targets: training uses :meth:`loss`)."""
+    def forward(self, points: Sequence[Tensor], num_rois: int | None = None) -> SecondStage:
+        """Both stages on a batch of clouds (N_i, 4) (no targets: training uses :meth:`loss`);
+        ``num_rois`` refines only the first K RoIs (the AP-at-K study) instead of the mode's count."""
         first = self.first_stage(points)
-        return self.second_stage(points, first, self.propose(first))
+        return self.second_stage(points, first, self.propose(first, num_rois))
 
     def loss(self, points: Sequence[Tensor], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
         """'loss' = center head + keypoint foreground + RoI head (OpenPCDet's ``get_training_loss``);
@@ -160,9 +161,10 @@ class PVRCNNPlusPlus(nn.Module):
         return self.roi_head.decode(second.head, second.rois)
 
     @torch.no_grad()
-    def predict_with_proposals(self, points: Sequence[Tensor]) -> tuple[list[FramePredictions], RoIs]:
-        """Final predictions and the first stage's RoIs (test-mode count) they refine."""
-        second = self(points)
+    def predict_with_proposals(self, points: Sequence[Tensor],
+                               num_rois: int | None = None) -> tuple[list[FramePredictions], RoIs]:
+        """Final predictions and the first stage's RoIs they refine (the test-mode count, or ``num_rois``)."""
+        second = self(points, num_rois)
         return self.postprocess(self._detections(second)), second.rois
 
     @torch.no_grad()
