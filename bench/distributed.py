@@ -251,7 +251,8 @@ def _convert(module: nn.Module, match: Callable[[nn.Module], bool],
 # ----------------------------------------------------------------------------- training
 
 class LossForward(nn.Module):
-    """``forward(points, boxes, labels) = detector.loss(...)``: what DDP wraps.
+    """``forward(*inputs) = detector.loss(*inputs)`` (points, boxes, labels for a detector; points,
+    point labels for a segmentation network): what DDP wraps.
 
     DDP synchronises gradients of what its ``forward`` computed; the loop trains through
     ``Detector.loss``, so this module makes the loss the forward. ``BENCH_DIST_FAIL=r:s`` makes
@@ -266,12 +267,12 @@ class LossForward(nn.Module):
         fail = os.environ.get("BENCH_DIST_FAIL", "")
         self._fail = tuple(int(v) for v in fail.split(":")) if fail else None
 
-    def forward(self, points: Sequence[Tensor], boxes: Sequence[Tensor], labels: Sequence[Tensor]) -> dict[str, Tensor]:
+    def forward(self, *inputs: Sequence[Tensor]) -> dict[str, Tensor]:
         self.calls += 1
         if self._fail is not None and self._fail == (self.rank, self.calls):
             raise RuntimeError(f"injected failure on rank {self.rank} at training step {self.calls} of this "
                                f"process (BENCH_DIST_FAIL={os.environ['BENCH_DIST_FAIL']})")
-        return self.detector.loss(points, boxes, labels)
+        return self.detector.loss(*inputs)
 
 
 def wrap_ddp(model: nn.Module, ctx: DistContext) -> Callable[..., dict[str, Tensor]]:

@@ -33,7 +33,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("core", ("bench.geometry", "bench.io_atomic", "bench.configs", "bench.progress")),
     ("parts", ("models",)),
     ("detectors", ("models.pointpillars", "models.pillarbin", "models.second_lite", "models.centerpoint",
-                   "models.voxelnet", "models.sesame", "models.pv_rcnn")),
+                   "models.voxelnet", "models.sesame", "models.pv_rcnn", "models.segmentation")),
     ("data", ("bench.data",)),
     ("synth", ("bench.synth",)),
     ("eval", ("bench.eval",)),

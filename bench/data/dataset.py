@@ -46,7 +46,7 @@ from bench.data import kitti
 from bench.data.augment import GlobalAugment
 from bench.data.default import ensure_dataset
 from bench.data.gt_database import GTSampler
-from bench.data.painting import ensure_painted
+from bench.data.painting import PAINTED_FEATURES, check_ground_truth_painted, ensure_painted
 from bench.data.road_plane import PLANES_DIR, read_plane
 from bench.data.types import CLASS_NAMES, Batch, KittiObjects, Sample
 from bench.geometry.calib import Calib
@@ -70,6 +70,12 @@ class KittiDataset(Dataset):
             ``FOV_POINTS_ONLY``: labels exist only in the camera's view, so points outside it
             would teach unlabelled objects as background). Applied before augmentation.
         shuffle_points: permute each sample's points at random (training; see the module doc).
+        point_labels: serve each point's class (segmentation training): the clouds must be
+            painted with the ground truth (``num_features`` 8: x, y, z, r + one-hot, e.g.
+            ``velodyne_painted_gt``); a sample's ``points`` are then the first 4 columns and its
+            ``point_labels`` the one-hot's argmax. The one-hot columns travel through GT sampling
+            (the database is cut from the painted clouds), augmentation, shuffling and cropping
+            with their points, so every point keeps its own label.
     """
 
     def __init__(self, root: str | os.PathLike, split: str, class_names: Sequence[str] = CLASS_NAMES,
@@ -77,7 +83,13 @@ class KittiDataset(Dataset):
                  velodyne_dir: str = "velodyne", augment: GlobalAugment | Mapping[str, Any] | None = None,
                  gt_sampling: GTSampler | Callable[..., GTSampler] | Mapping[str, Any] | None = None,
                  num_features: int = kitti.POINT_FEATURES, seed: int | None = None,
-                 fov_only: bool = False, shuffle_points: bool = False) -> None:
+                 fov_only: bool = False, shuffle_points: bool = False, point_labels: bool = False) -> None:
+        if point_labels and num_features != PAINTED_FEATURES:
+            raise ValueError(f"point_labels=True reads each point's class from painted clouds "
+                             f"({PAINTED_FEATURES} columns), but num_features={num_features} ({root}, "
+                             f"velodyne_dir={velodyne_dir}); use a ground-truth painted dataset "
+                             f"(dataset=synth_painted_gt, synth_tiny_painted_gt)")
+        self.point_labels = bool(point_labels)
         self.root = Path(root)
         self.split = split
         self.class_names = list(class_names)
@@ -216,7 +228,12 @@ class KittiDataset(Dataset):
         if self.augment is not None or self.gt_sampling is not None or self.shuffle_points:
             points, boxes, labels, difficulty = self._augment(i, objs, calib, points, boxes, labels, difficulty)
         points, (boxes, labels, difficulty) = self.crop(points, boxes, labels, difficulty)
-        return Sample(self.frame_ids[i], points.contiguous(), boxes.float().contiguous(), labels, difficulty)
+        point_labels = None
+        if self.point_labels:
+            point_labels = points[:, kitti.POINT_FEATURES:].argmax(1)
+            points = points[:, : kitti.POINT_FEATURES]
+        return Sample(self.frame_ids[i], points.contiguous(), boxes.float().contiguous(), labels, difficulty,
+                      point_labels)
 
     def _augment(self, i: int, objs: KittiObjects, calib: Calib, points: Tensor, boxes: Tensor, labels: Tensor,
                  difficulty: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -258,11 +275,12 @@ def collate(samples: Sequence[Sample]) -> Batch:
     """Batch samples, keeping each frame's variable-sized cloud and boxes as list entries."""
     return Batch(frame_ids=[s.frame_id for s in samples], points=[s.points for s in samples],
                  boxes=[s.boxes for s in samples], labels=[s.labels for s in samples],
-                 difficulty=[s.difficulty for s in samples])
+                 difficulty=[s.difficulty for s in samples],
+                 point_labels=[s.point_labels for s in samples if s.point_labels is not None])
 
 
 def dataset_from_config(dataset_cfg: Any, split: str | None = None, training: bool = False,
-                  seed: int | None = None) -> KittiDataset:
+                  seed: int | None = None, point_labels: bool = False) -> KittiDataset:
     """The dataset a config describes (generating the default synthetic data when needed).
 
     Args:
@@ -270,7 +288,11 @@ def dataset_from_config(dataset_cfg: Any, split: str | None = None, training: bo
         split: the split to read; default ``train_split`` when training, else ``val_split``.
         training: apply ``dataset.augment`` and ``dataset.gt_sampling`` (Hydra ``_target_``
             nodes; null disables either) and ``dataset.shuffle_points`` (default true).
+        point_labels: samples carry per-point classes (:class:`KittiDataset`); the dataset must
+            be painted with ground-truth semantics, not with predictions (``paint.checkpoint``).
     """
+    if point_labels:
+        check_ground_truth_painted(dataset_cfg)
     # A ``paint`` block (configs/dataset/*painted*.yaml) reads clouds that carry semantic classes.
     root = ensure_painted(dataset_cfg) if dataset_cfg.get("paint") else ensure_dataset(dataset_cfg)
     split = split or (dataset_cfg.get("train_split", "train") if training else dataset_cfg.get("val_split", "val"))
@@ -284,4 +306,5 @@ def dataset_from_config(dataset_cfg: Any, split: str | None = None, training: bo
                         velodyne_dir=dataset_cfg.get("velodyne_dir", "velodyne"), augment=augment,
                         gt_sampling=gt_sampling, num_features=dataset_cfg.get("num_features", kitti.POINT_FEATURES),
                         seed=seed, fov_only=dataset_cfg.get("fov_only", False),
-                        shuffle_points=training and bool(dataset_cfg.get("shuffle_points", True)))
+                        shuffle_points=training and bool(dataset_cfg.get("shuffle_points", True)),
+                        point_labels=point_labels)

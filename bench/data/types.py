@@ -51,6 +51,8 @@ class Sample:
     boxes:      (M, 7) float32 LiDAR boxes of the evaluated classes.
     labels:     (M,) int64 index into ``CLASS_NAMES``.
     difficulty: (M,) int64 0 easy, 1 moderate, 2 hard, -1 none of them.
+    point_labels: (N,) int64 class of each point (SeSame's 4 classes, :data:`bench.data.semantic_kitti.
+                DETECTION_CLASSES`) when the dataset was asked for them (segmentation training), else None.
     """
 
     frame_id: str
@@ -58,21 +60,25 @@ class Sample:
     boxes: Tensor
     labels: Tensor
     difficulty: Tensor
+    point_labels: Tensor | None = None
 
 
 @dataclass
 class Batch:
-    """A collated batch: lists keep each frame's variable-sized cloud and boxes."""
+    """A collated batch: lists keep each frame's variable-sized cloud and boxes (and, for
+    segmentation training, each cloud's per-point labels; empty otherwise)."""
 
     frame_ids: list[str]
     points: list[Tensor]
     boxes: list[Tensor]
     labels: list[Tensor]
     difficulty: list[Tensor] = field(default_factory=list)
+    point_labels: list[Tensor] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.frame_ids)
 
     def to(self, device) -> "Batch":
         return Batch(self.frame_ids, [p.to(device) for p in self.points], [b.to(device) for b in self.boxes],
-                     [l.to(device) for l in self.labels], [d.to(device) for d in self.difficulty])
+                     [l.to(device) for l in self.labels], [d.to(device) for d in self.difficulty],
+                     [p.to(device) for p in self.point_labels])

@@ -26,6 +26,7 @@ from typing import Any
 import torch
 
 from bench.io_atomic import atomic_torch_save, atomic_write_json
+from models.build import model_state_dict  # noqa: F401 - its home is models.build; re-exported here
 from models.pointpillars import load_openpcdet
 
 log = logging.getLogger(__name__)
@@ -98,19 +99,6 @@ def latest(ckpt_dir: Path) -> Path | None:
 def load(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read a checkpoint written by :func:`save` (full pickle: optimizer and RNG states)."""
     return torch.load(path, map_location=map_location, weights_only=False)
-
-
-def model_state_dict(obj: Any) -> dict[str, torch.Tensor]:
-    """The model weights inside a checkpoint of ours (``model``), OpenPCDet's (``model_state``)
-    or a bare state dict."""
-    if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
-        return obj["model"]
-    if isinstance(obj, dict) and "model_state" in obj:
-        return obj["model_state"]
-    if isinstance(obj, dict) and all(isinstance(v, torch.Tensor) for v in obj.values()):
-        return obj
-    raise ValueError("not a checkpoint: expected a dict with 'model' (bench.train), 'model_state' "
-                     "(OpenPCDet) or a plain state dict")
 
 
 def resolve(path: str | Path) -> Path:

@@ -19,6 +19,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from bench.data.dataset import collate, dataset_from_config
+from bench.data.types import Batch
 from bench.loop import seeding
 from bench.loop.signals import StopRequest
 from bench.progress import progress_bar
@@ -48,16 +49,17 @@ def resolve_device(name: str) -> str:
 # ----------------------------------------------------------------------------- data
 
 def build_dataset(dataset_cfg: DictConfig, split: str, point_cloud_range: Sequence[float], train: bool,
-                  seed: int | None = None) -> Dataset:
+                  seed: int | None = None, point_labels: bool = False) -> Dataset:
     """A :class:`bench.data.dataset.KittiDataset` of ``split`` (augmentation only when ``train``).
 
     The crop range is the detector's (``model.point_cloud_range``): what it can see is what it
     learns and is scored on. With an integer ``seed`` the augmentation of sample i in epoch e
     depends on (seed, e, i) only (the dataset's ``set_epoch``), whatever the worker count, which
-    is what makes a mid-epoch resume exact.
+    is what makes a mid-epoch resume exact. ``point_labels``: samples carry per-point classes
+    (a segmentation model's training and evaluation; the dataset must be ground-truth painted).
     """
     cfg = OmegaConf.merge(dataset_cfg, {"point_cloud_range": list(point_cloud_range)})
-    return dataset_from_config(cfg, split=split, training=train, seed=seed)
+    return dataset_from_config(cfg, split=split, training=train, seed=seed, point_labels=point_labels)
 
 
 class EpochSampler(Sampler[int]):
@@ -190,7 +192,7 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
         sums: loss-term sums over the ``start_batch`` batches already done (mid-epoch resume), so
             the epoch's mean loss is the same as an uninterrupted epoch's.
         stop: polled after each step; when set the epoch ends early with ``stopped=True``.
-        loss_fn: ``(points, boxes, labels) -> loss dict``; default ``model.loss``. Under DDP the
+        loss_fn: ``(*loss_inputs(model, batch)) -> loss dict``; default ``model.loss``. Under DDP the
             wrapped loss (:func:`bench.distributed.wrap_ddp`), which averages gradients over ranks.
         on_step: called after each step as ``on_step(step, losses, lr, grad_norm, frames, seconds)``
             (e.g. :meth:`bench.loop.tensorboard.TensorBoardLogger.on_step`).
@@ -228,7 +230,7 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
             batch = batch.to(device)
             wait += time.perf_counter() - tw
             with _autocast(device, amp, amp_dtype):
-                losses = loss_fn(batch.points, batch.boxes, batch.labels)
+                losses = loss_fn(*loss_inputs(model, batch))
             loss = losses["loss"]
             value = float(loss.detach())
             if not math.isfinite(value):
@@ -262,6 +264,17 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
     return EpochResult(mean_loss=sums.get("loss", float("nan")) / n, batches_done=done, step=step, stopped=stopped,
                        parts={k: v / n for k, v in sums.items()}, seconds=time.perf_counter() - t0, frames=frames,
                        sums=sums, data_wait_s=wait)
+
+
+def loss_inputs(model: nn.Module, batch: Batch) -> tuple[list[Tensor], ...]:
+    """What ``model.loss`` takes from a batch: (points, boxes, labels) for a detector,
+    (points, point_labels) for a segmentation network (``task = "segmentation"``)."""
+    if getattr(model, "task", "detection") == "segmentation":
+        if len(batch.point_labels) != len(batch.points):
+            raise ValueError(f"a segmentation model needs per-point labels, but the batch has "
+                             f"{len(batch.point_labels)} label tensors for {len(batch.points)} clouds")
+        return batch.points, batch.point_labels
+    return batch.points, batch.boxes, batch.labels
 
 
 def _backward_step(loss: Tensor, model: nn.Module, optimizer: torch.optim.Optimizer,

@@ -1,5 +1,6 @@
 """Evaluate a detector's val-split predictions: KITTI AP (with bootstrap intervals), RoI recall,
-KITTI-format prediction files.
+KITTI-format prediction files; or a segmentation network's: per-class IoU and mIoU
+(:func:`evaluate_segmenter`, :mod:`bench.eval.segmentation`).
 
 Uses the shared pieces only: :func:`bench.data.kitti.detections_to_kitti` /
 :func:`bench.data.kitti.write_label` for the files, :func:`bench.eval.kitti_ap.evaluate` for AP
@@ -28,6 +29,7 @@ from bench.data.kitti import detections_to_kitti, select, write_label
 from bench.eval import kitti_ap
 from bench.eval.kitti_ap import evaluate, pr_curves
 from bench.eval.recall import roi_recall, write_recall
+from bench.eval.segmentation import confusion_matrix, iou_block
 from bench.loop import checkpoint as ckpt
 from bench.loop import engine, plots
 from bench.loop.memory import PeakMemory
@@ -256,3 +258,64 @@ def evaluate_detector(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, devi
     return {"ap": result["ap"], "recall": result["recall"], "val_frames": result["val_frames"],
             "fov_dropped_detections": result["fov_dropped_detections"], "inference_memory": mem.as_dict(),
             "speed": speed, "artifacts": artifacts, "val_skipped_frames": skipped}
+
+
+@torch.no_grad()
+def segmentation_confusion(model: torch.nn.Module, loader: Any, device: str, num_classes: int,
+                           max_frames: int | None = None,
+                           stop: StopRequest | None = None) -> list[tuple[str, torch.Tensor]]:
+    """Per frame of the loader (at most ``max_frames``): (frame id, (K, K) confusion matrix of
+    ``model.predict`` against the batch's ``point_labels``)."""
+    model.eval()
+    out: list[tuple[str, torch.Tensor]] = []
+    for batch in loader:
+        batch = batch.to(device)
+        for fid, pred, target in zip(batch.frame_ids, model.predict(batch.points), batch.point_labels):
+            out.append((fid, confusion_matrix(pred, target, num_classes)))
+        if (max_frames is not None and len(out) >= max_frames) or (stop is not None and stop.requested):
+            break
+    return out[:max_frames] if max_frames is not None else out
+
+
+def evaluate_segmenter(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, run_dir: Path,
+                       stop: StopRequest | None = None, ctx: D.DistContext | None = None) -> dict[str, Any] | None:
+    """The one evaluation of a segmentation network: per-class IoU and mIoU over every point of
+    the (first ``eval.max_frames``) val frames, then batch-1 speed (stages voxelize, encode,
+    backbone, classify). Under torchrun each rank scores its share; the frames are gathered so
+    each counts once.
+
+    Returns the metrics.json blocks ``segmentation``, ``val_frames``, ``memory.inference``,
+    ``speed`` and the artifacts (the main rank; None on the others).
+    """
+    ctx = ctx or D.DistContext(device=device)
+    e = cfg.eval
+    if str(e.get("precision", "fp32")) != "fp32":
+        raise ValueError(f"eval.precision={e.precision}: a segmentation model is evaluated in fp32 only")
+    classes = list(model.class_names)
+    loader = engine.make_loader(val_ds, e.batch_size, shuffle=False, num_workers=e.num_workers, seed=cfg.seed,
+                                epoch=0, rank=ctx.rank, world_size=ctx.world_size,
+                                limit=e.max_frames if ctx.distributed else None)
+    with PeakMemory(device) as mem:
+        frames = segmentation_confusion(model, loader, device, len(classes),
+                                        None if ctx.distributed else e.max_frames, stop)
+    if stop is not None and stop.requested:
+        raise Interrupted(stop.signum or 2, str(ckpt.latest(run_dir / "checkpoints")))
+    if ctx.distributed:
+        order = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
+        frames = D.gather_by_key(frames, key=lambda f: order[f[0]], ctx=ctx)
+    if not ctx.is_main:
+        return None
+    if not frames:
+        raise ValueError("no val frames to evaluate (is the val split empty?)")
+    block = iou_block(sum(c for _, c in frames), classes)
+    log.info("segmentation on %d val frames: mIoU %s %%; IoU %s", len(frames), _pct(block["miou"]),
+             ", ".join(f"{c} {_pct(v)}" for c, v in block["iou"].items()))
+    clouds = [val_ds[i].points.to(device) for i in range(min(e.speed.frames, len(val_ds)))]
+    speed = measure_speed(model, clouds, device, warmup=e.speed.warmup, iterations=e.speed.iterations,
+                          precision="fp32", params=sum(p.numel() for p in model.parameters()))
+    return {"segmentation": block, "val_frames": len(frames), "inference_memory": mem.as_dict(), "speed": speed,
+            "artifacts": {}, "val_skipped_frames": getattr(val_ds, "skipped", None)}
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f}"

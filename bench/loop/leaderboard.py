@@ -593,7 +593,16 @@ def write_all(lb: Leaderboard, out_dir: Path, title: str, command: str, main: di
 
 
 def run_row_markdown(record: dict[str, Any], ap_set: str = "R40") -> str:
-    """The leaderboard row of one run (printed at the end of ``python -m bench.train``)."""
+    """The leaderboard row of one run (printed at the end of ``python -m bench.train``); a
+    segmentation run's row has its per-class IoU and mIoU instead of AP."""
+    if record.get("segmentation"):
+        seg = record["segmentation"]
+        cells = {"run": record.get("run_name"), "status": record.get("status"),
+                 **{f"IoU {c}": "-" if v is None else f"{v:.1f}" for c, v in seg["iou"].items()},
+                 "mIoU": "-" if seg["miou"] is None else f"{seg['miou']:.1f}",
+                 "FPS": f"{_dig(record, 'speed', 'fps'):.1f}" if _dig(record, "speed", "fps") else "-",
+                 "device": str(_dig(record, "speed", "device"))}
+        return "Segmentation row (val points, %):\n" + _md(pd.DataFrame([cells]))
     g = Group(record.get("config_key", ""), record.get("group") or record.get("model", "?"), [record])
     cells = {"run": record.get("run_name"), "status": record.get("status")}
     for metric in ("3d", "bev"):

@@ -71,6 +71,15 @@ Learning curve (bench.loop.curve; added keys, null in runs without them)::
                      (true / false / null = too few evaluations or no curve), "detail" (the rule's
                      numbers in words)}
 
+Segmentation runs (a model config with a ``segmenter`` node, e.g. model=seg_pillar_cpu) have
+``ap``, ``recall`` and ``fov_dropped_detections`` null and instead::
+
+    segmentation    {"classes", "iou": {class: % or null (no true and no predicted point)},
+                     "miou" (mean of the defined IoUs, %), "accuracy" (%), "points",
+                     "points_per_class", "confusion" (K x K counts, rows the true class), "units"}
+                    over every point of the val frames (bench.eval.segmentation); ``speed``'s
+                    ``stages_ms`` are voxelize, encode, backbone, classify
+
 Blocks a run has not reached yet are null. ``profile.json`` (``python -m bench.profile``) holds
 the same ``memory`` (key ``inference``) and ``speed`` blocks.
 """

@@ -9,6 +9,10 @@ Everything a run writes lies in its run folder::
     recall.csv, recall.png, pr_<metric>.png, bev/<frame>.png
     curve.csv, curve.png   with eval.every=N: the val split scored during training (docs/learning_curves.md)
 
+A segmentation network (a model config with a ``segmenter`` node, configs/model/seg_pillar.yaml)
+trains on per-point labels of a ground-truth painted dataset and is scored by per-class IoU and
+mIoU (metrics.json ``segmentation``; :func:`bench.loop.evaluate.evaluate_segmenter`) instead of AP.
+
 ``eval.every=N`` scores the val split after every N-th epoch as well (learning curve, best
 checkpoint); ``train.until_plateau=true`` stops when it has stopped improving beyond its bootstrap
 noise, or at ``train.max_epochs`` (:mod:`bench.loop.curve`).
@@ -42,12 +46,12 @@ from bench.loop import engine, metrics, seeding, train_speed
 from bench.loop.config import config_group_key, group_label
 from bench.loop.curve import LearningCurve, cpu_seconds, make_point
 from bench.loop.curve import Settings as CurveSettings
-from bench.loop.evaluate import evaluate_detector, score_val
+from bench.loop.evaluate import evaluate_detector, evaluate_segmenter, score_val
 from bench.loop.memory import PeakMemory
 from bench.loop.run_lock import hold
 from bench.loop.signals import Interrupted, StopRequest
 from bench.loop.tensorboard import open_logger
-from models.build import build_detector
+from models.build import build_detector, is_segmentation
 
 log = logging.getLogger("bench.train")
 
@@ -297,6 +301,10 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
         seeding.make_deterministic(device)
         stack.enter_context(raw_stop)
         lc = LearningCurve(CurveSettings.from_config(cfg))  # its keys fail here, before any work
+        segmentation = is_segmentation(cfg.model)
+        if segmentation and lc.settings.every:
+            raise ValueError(f"eval.every={lc.settings.every} scores detection AP during training; a segmentation "
+                             f"model (model={cfg.model.name}) is scored once, at the end: set eval.every=null")
         train_ds, val_ds = _build_datasets(cfg, ctx)
         model = build_detector(cfg.model)
         if ctx.distributed and cfg.dist.sync_bn:
@@ -320,8 +328,9 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
         write()
         model = D.revert_sync_batchnorm(model)  # evaluation and timing use the plain layers
         t_eval = time.perf_counter()
-        ev = evaluate_detector(cfg, model, val_ds, device, run_dir, stop, ctx)
-        if ev is not None and tb is not None:
+        evaluate = evaluate_segmenter if segmentation else evaluate_detector   # IoU / mIoU instead of AP
+        ev = evaluate(cfg, model, val_ds, device, run_dir, stop, ctx)
+        if ev is not None and tb is not None and not segmentation:
             tb.on_evaluation(record["train"]["iterations"], ev["ap"], ev["recall"])
         if ev is not None:
             record["memory"]["inference"] = ev.pop("inference_memory")
@@ -402,7 +411,10 @@ def _finish_curve(cfg: DictConfig, lc: LearningCurve, record: dict[str, Any], mo
 def _build_datasets(cfg: DictConfig, ctx: D.DistContext) -> tuple[Any, Any]:
     """Train and val datasets; under torchrun the main rank builds first (it may generate the
     synthetic data on first use) while the others wait, so no two ranks generate at once."""
-    want, have = int(cfg.model.get("num_point_features", 4)), int(cfg.dataset.get("num_features", 4))
+    # A segmentation model reads the 4 plain columns of a painted dataset whose one-hot becomes
+    # the labels (bench.data.dataset.KittiDataset(point_labels=True) checks it is painted).
+    seg = is_segmentation(cfg.model)
+    want, have = int(cfg.model.get("num_point_features", 4)), 4 if seg else int(cfg.dataset.get("num_features", 4))
     if want != have:   # painted (SeSame) models read 8 columns, plain clouds have 4
         raise ValueError(f"model {cfg.model.name} reads {want} features a point (model.num_point_features) but "
                          f"dataset {cfg.dataset.name} has {have} (dataset.num_features); painted models need a "
@@ -410,8 +422,9 @@ def _build_datasets(cfg: DictConfig, ctx: D.DistContext) -> tuple[Any, Any]:
 
     def build() -> tuple[Any, Any]:
         return (engine.build_dataset(cfg.dataset, cfg.dataset.train_split, cfg.model.point_cloud_range, train=True,
-                                     seed=int(cfg.seed)),
-                engine.build_dataset(cfg.dataset, cfg.dataset.val_split, cfg.model.point_cloud_range, train=False))
+                                     seed=int(cfg.seed), point_labels=seg),
+                engine.build_dataset(cfg.dataset, cfg.dataset.val_split, cfg.model.point_cloud_range, train=False,
+                                     point_labels=seg))
 
     if ctx.is_main:
         built = build()

@@ -13,6 +13,12 @@ on CUDA; a no-op on CPU) so the clock measures finished work. Two passes:
   folding, channels-last, optional bf16) is timed through its own stage methods
   (``fast_path: true`` in the block). The stage medians add up to about the end-to-end
   median (the extra synchronisations cost a little on CUDA).
+* a segmentation network (``task = "segmentation"``,
+  :class:`models.segmentation.pillar_seg.PillarSegmenter`): voxelize, encode, backbone, classify
+  (the per-point head and the argmax);
+* a :class:`models.segmentation.painted.PaintedDetector` (SeSame with predicted painting):
+  ``segment`` (the segmentation network's predict and the painting) before its detector's stages,
+  so its end-to-end latency includes the segmentation.
 
 FLOPs (:func:`count_flops`) come from ``torch.utils.flop_counter.FlopCounterMode`` over one
 forward up to the head. It counts aten matmul/conv ops; it does not see spconv's sparse
@@ -77,12 +83,23 @@ def _stages(detector: nn.Module) -> tuple[Callable, Callable, Callable, Callable
 
 
 def _stage_times(detector: nn.Module, points: Tensor, device: str) -> dict[str, float]:
-    voxelize, encode, backbone, head, inner, autocast = _stages(detector)
     marks = [time.perf_counter()]
 
     def mark() -> None:
         _sync(device)
         marks.append(time.perf_counter())
+
+    if hasattr(detector, "segmenter") and hasattr(detector, "paint"):   # PaintedDetector
+        painted = detector.paint([points]); mark()
+        return {"segment": (marks[1] - marks[0]) * 1e3, **_stage_times(detector.detector, painted[0], device)}
+    if getattr(detector, "task", None) == "segmentation":
+        voxels = detector.voxelizer([points]); mark()
+        feats = detector.encoder(voxels); mark()
+        bev = detector.backbone(feats); mark()
+        detector.decode([points], *detector.classify([points], bev)); mark()
+        names = ("voxelize", "encode", "backbone", "classify")
+        return {n: (marks[i + 1] - marks[i]) * 1e3 for i, n in enumerate(names)}
+    voxelize, encode, backbone, head, inner, autocast = _stages(detector)
 
     voxels = voxelize([points]); mark()
     with autocast():
@@ -110,7 +127,8 @@ def measure_speed(detector: nn.Module, clouds: Sequence[Tensor], device: str, wa
     autocast = autocast or contextlib.nullcontext
     was_training = detector.training
     detector.eval()
-    fast_path = hasattr(detector, "voxelize") and hasattr(detector, "detector")
+    timed = getattr(detector, "detector", None) if hasattr(detector, "segmenter") else detector   # PaintedDetector's
+    fast_path = hasattr(timed, "voxelize") and hasattr(timed, "detector")
     frame = lambda i: clouds[i % len(clouds)]  # noqa: E731
     total: list[float] = []
     stages: dict[str, list[float]] = {}

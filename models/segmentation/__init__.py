@@ -1,0 +1,1 @@
+"""Point-wise semantic segmentation networks (SeSame's painting source): :mod:`.pillar_seg`."""
