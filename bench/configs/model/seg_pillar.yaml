@@ -21,7 +21,7 @@ segmenter:
   num_point_features: ${model.num_point_features}
   point_channels: 32
   head_channels: [64]
-  # Points are mostly background (synth_tiny's val points: 92 % background, 7.6 % car, 0.2 %
+  # Points are mostly background (4 val frames of synth_tiny: 92 % background, 7.6 % car, 0.2 %
   # pedestrian, 0.2 % cyclist); the rarer classes weigh more in the cross-entropy.
   class_weights: [1.0, 2.0, 8.0, 8.0]
   voxelizer:
