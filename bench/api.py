@@ -8,6 +8,7 @@
     loaded = api.load(run.run_dir)                  # or a checkpoint file
     report = api.evaluate(loaded.model, loaded.val_dataset(), loaded.cfg, out_dir="/tmp/eval")
     report = api.evaluate_checkpoint(run.checkpoint, precision="bf16")   # python -m bench.eval checkpoint=...
+    report = api.evaluate_checkpoint(run.checkpoint, runtime="openvino", precision="bf16")   # ... runtime=openvino
     record = api.profile(["model=second_lite_cpu"])                      # python -m bench.profile ...
 
 Each takes either a composed config or the command line's overrides (composed here exactly as the
@@ -26,6 +27,8 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from bench.configs import compose as compose_config
+from bench.deploy.profile import deployed_runner
+from bench.deploy.runtimes import check_choice
 from bench.io_atomic import atomic_write_json
 from bench.loop import checkpoint as ckpt
 from bench.loop import engine
@@ -181,12 +184,14 @@ class Report:
 
 
 def evaluate(model: torch.nn.Module, dataset: Any, cfg: DictConfig, out_dir: str | Path,
-             device: str = "cpu") -> Report:
+             device: str = "cpu", predictor: torch.nn.Module | None = None) -> Report:
     """Predict, score (devkit AP with intervals, RoI recall) and time ``dataset`` with ``model``,
-    under ``cfg.eval`` (a composed train config or a run's), writing files into ``out_dir``."""
+    under ``cfg.eval`` (a composed train config or a run's), writing files into ``out_dir``.
+    ``predictor``: a deployed form of ``model`` that predicts and is timed instead (a runtime's,
+    :func:`bench.deploy.profile.deployed_runner`)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    block = evaluate_detector(cfg, model, dataset, engine.resolve_device(device), out_dir)
+    block = evaluate_detector(cfg, model, dataset, engine.resolve_device(device), out_dir, predictor=predictor)
     assert block is not None  # a single process is always the main rank
     return Report(ap=block["ap"], recall=block["recall"], val_frames=block["val_frames"], speed=block["speed"],
                   memory={"inference": block["inference_memory"]}, artifacts=block["artifacts"],
@@ -194,25 +199,64 @@ def evaluate(model: torch.nn.Module, dataset: Any, cfg: DictConfig, out_dir: str
                   skipped_frames={"val": block["val_skipped_frames"]})
 
 
+def eval_dir_name(runtime: str, precision: str) -> str:
+    """Default folder of an evaluation in its run: ``eval_<precision>`` (torch), ``eval_<runtime>_<precision>``."""
+    return f"eval_{precision}" if runtime == "torch" else f"eval_{runtime}_{precision}"
+
+
+def _runtime_predictor(loaded: Loaded, runtime: str, precision: str, stages: Sequence[str], onnx: Path | None,
+                       threads: int | None, calibration_frames: int) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """The run's model in an ONNX runtime (:func:`bench.deploy.profile.deployed_runner`, as the
+    profile builds it) and what the record says of it. The export is traced on the first train
+    frame; int8 is calibrated on the first ``calibration_frames`` train frames (never on the val
+    split it is scored on)."""
+    c = loaded.cfg
+    train_ds = engine.build_dataset(c.dataset, c.dataset.train_split, c.model.point_cloud_range, train=False)
+    if calibration_frames < 1 or len(train_ds) == 0:
+        raise ValueError(f"runtime={runtime}: needs calibration_frames >= 1 (got {calibration_frames}) and a "
+                         f"non-empty train split ({len(train_ds)} frames) to trace the export on")
+    clouds = [train_ds[i].points for i in range(min(calibration_frames, len(train_ds)))]
+    predictor = deployed_runner(loaded.model, runtime, clouds[0], precision=precision, onnx=onnx, threads=threads,
+                                bf16_stages=stages, calibration=clouds)
+    info = {"onnx": str(onnx) if onnx else "exported at evaluation, traced on the first train frame",
+            "stage_precision": dict(predictor.stage_precision),
+            "calibration": {"split": str(c.dataset.train_split), "frames": len(clouds)} if precision == "int8" else None}
+    return predictor, info
+
+
 def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir: str | Path | None = None,
                         max_frames: int | None = None, device: str = "cpu",
-                        bf16_stages: Sequence[str] | None = None) -> dict[str, Any]:
+                        bf16_stages: Sequence[str] | None = None, runtime: str = "torch",
+                        onnx: str | Path | None = None, threads: int | None = None,
+                        calibration_frames: int = 8) -> dict[str, Any]:
     """Evaluate a trained checkpoint on its run's val split; writes and returns ``eval.json``.
 
-    The run's own ``eval`` settings apply (so fp32 reproduces its AP), with ``precision`` (bf16
-    through models.inference's fast path) and ``max_frames`` when given.
+    The run's own ``eval`` settings apply (so torch fp32 reproduces its AP), with ``precision``
+    and ``max_frames`` when given. ``runtime``: ``torch`` (fp32: the model itself; bf16:
+    models.inference's fast path), or ``onnxruntime`` / ``openvino``: the network runs in that
+    runtime as the profile runs it (fp32 / int8 / bf16 where supported, ``bench.deploy.runtimes``;
+    voxelizer and post-processing stay in torch), from the graphs of ``onnx`` (a ``bench.export``
+    output of this checkpoint) or exported now. ``threads``: the runtime's threads (default torch's).
     """
+    check_choice(runtime, precision)
+    if runtime != "torch" and engine.resolve_device(device) != "cpu":
+        raise ValueError(f"runtime={runtime} runs on the CPU here; use device=cpu (got device={device})")
     loaded = load(checkpoint, device)
     cfg = loaded.cfg
     stages = list(bf16_stages or DEFAULT_BF16_STAGES)
     cfg.eval.precision, cfg.eval.bf16_stages, cfg.train.progress = precision, stages, False
     if max_frames is not None:
         cfg.eval.max_frames = max_frames
-    out = Path(out_dir) if out_dir is not None else loaded.run_dir / f"eval_{precision}"
-    report = evaluate(loaded.model, loaded.val_dataset(), cfg, out, device)
+    predictor, deployed = None, None
+    if runtime != "torch":
+        predictor, deployed = _runtime_predictor(loaded, runtime, precision, stages,
+                                                 Path(onnx) if onnx else None, threads, calibration_frames)
+    out = Path(out_dir) if out_dir is not None else loaded.run_dir / eval_dir_name(runtime, precision)
+    report = evaluate(loaded.model, loaded.val_dataset(), cfg, out, device, predictor=predictor)
     record = {"checkpoint": loaded.checkpoint, "run_dir": str(loaded.run_dir), "model": cfg.model.name,
-              "dataset": cfg.dataset.name, "precision": precision,
-              "bf16_stages": stages if precision == "bf16" else None, "device": engine.resolve_device(device),
+              "dataset": cfg.dataset.name, "runtime": runtime, "precision": precision,
+              "bf16_stages": stages if precision == "bf16" else None, "deployed": deployed,
+              "device": engine.resolve_device(device),
               "ap": report.ap, "recall": report.recall, "val_frames": report.val_frames, "memory": report.memory,
               "speed": report.speed, "artifacts": report.artifacts, "skipped_frames": report.skipped_frames}
     atomic_write_json(out / "eval.json", record)

@@ -10,11 +10,15 @@ relaxed: false         # also BEV / 3D at 0.5 / 0.25 / 0.25 (under "relaxed" in 
 bootstrap: 200         # resamples for the 95% intervals; 0 switches them off
 seed: 0                # resampling seed
 show_intervals: true   # print the intervals under the table
-# Or evaluate a trained checkpoint on its run's val split (bench.eval.from_checkpoint):
+# Or evaluate a trained checkpoint on its run's val split (bench.api.evaluate_checkpoint):
 checkpoint: null       # RUN/checkpoints/epoch_NNN.pt of a bench.train run (its metrics.json gives the config)
-precision: fp32        # fp32 | bf16 (models.inference's bf16 fast path)
+runtime: torch         # torch | onnxruntime | openvino: what runs the network (docs/deployment.md)
+precision: fp32        # torch: fp32 | bf16 (models.inference's fast path); onnxruntime: fp32 | int8; openvino: fp32 | bf16
 bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in bf16
-out_dir: null          # default RUN/eval_<precision>/
+onnx: null             # ONNX runtimes: a bench.export output of this checkpoint (null: exported now)
+threads: null          # ONNX runtimes' threads (null: torch's)
+calibration_frames: 8  # int8: calibrated on the first N train-split frames
+out_dir: null          # default RUN/eval_<precision>/ (torch), RUN/eval_<runtime>_<precision>/
 max_frames: null       # first N val frames only (null: the run's own eval.max_frames)
 device: cpu            # cpu | cuda | auto
 

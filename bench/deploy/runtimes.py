@@ -1,4 +1,5 @@
-"""Deployment runtimes behind one interface, for ``python -m bench.profile runtime=...``.
+"""Deployment runtimes behind one interface, for ``python -m bench.profile runtime=...`` and
+``python -m bench.eval checkpoint=... runtime=...``.
 
 ``build_runner(detector, runtime, precision, graphs, threads)`` returns what
 :func:`bench.loop.timing.measure_speed` times, with the stage methods it reads (``voxelize``,
@@ -216,8 +217,11 @@ class RuntimeDetector(nn.Module):
 
     @torch.inference_mode()
     def predict(self, points: Sequence[Tensor]) -> list[FramePredictions]:
+        """Detections of each cloud (N_i, 4); the graphs run batch 1, so a batch (an evaluation's
+        val loader) is run a cloud at a time."""
         det = self.detector
-        return det.postprocess(det.head.decode(self(points), det.postprocess.pre_nms_top_k))
+        return [p for cloud in points
+                for p in det.postprocess(det.head.decode(self([cloud]), det.postprocess.pre_nms_top_k))]
 
 
 def build_runner(detector: nn.Module, runtime: str, precision: str = "fp32", onnx_path: str | Path | None = None,

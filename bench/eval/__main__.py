@@ -1,6 +1,7 @@
 """``python -m bench.eval gt_dir=LABEL_DIR pred_dir=PRED_DIR [out=FILE.json] [split=FILE]`` (Hydra app),
-or ``python -m bench.eval checkpoint=RUN/checkpoints/epoch_NNN.pt [precision=bf16]`` to predict and
-score a trained checkpoint's val split (:func:`bench.api.evaluate_checkpoint`).
+or ``python -m bench.eval checkpoint=RUN/checkpoints/epoch_NNN.pt [runtime=torch|onnxruntime|openvino]
+[precision=fp32|bf16|int8]`` to predict and score a trained checkpoint's val split, the network run
+by that runtime (:func:`bench.api.evaluate_checkpoint`).
 
 Primary config: ``configs/eval.yaml`` (``relaxed=true``, ``bootstrap=0``, ``classes=[Car]`` ...).
 Prints the devkit-style table (and the 95% intervals) and, with ``out=``, writes the JSON of
@@ -14,7 +15,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from bench.api import evaluate_checkpoint
+from bench.api import eval_dir_name, evaluate_checkpoint
 from bench.configs import CONFIG_DIR
 from bench.eval.kitti_ap import format_intervals, format_table
 from bench.eval.label_files import evaluate_dirs
@@ -46,11 +47,13 @@ def main(cfg: DictConfig) -> None:
 def _checkpoint(cfg: DictConfig) -> None:
     rec = evaluate_checkpoint(_abs(cfg.checkpoint), precision=str(cfg.precision), out_dir=_abs(cfg.out_dir),
                               max_frames=cfg.max_frames, device=str(cfg.device),
-                              bf16_stages=tuple(cfg.bf16_stages))
+                              bf16_stages=tuple(cfg.bf16_stages), runtime=str(cfg.runtime), onnx=_abs(cfg.onnx),
+                              threads=int(cfg.threads) if cfg.threads else None,
+                              calibration_frames=int(cfg.calibration_frames))
     print(format_table(rec["ap"]))
-    out = _abs(cfg.out_dir) or Path(rec["run_dir"]) / f"eval_{rec['precision']}"
-    print(json.dumps({"eval_json": str(out / "eval.json"), "precision": rec["precision"], "frames": rec["val_frames"],
-                      "latency_ms_median": rec["speed"]["latency_ms"]["median"]}))
+    out = _abs(cfg.out_dir) or Path(rec["run_dir"]) / eval_dir_name(rec["runtime"], rec["precision"])
+    print(json.dumps({"eval_json": str(out / "eval.json"), "runtime": rec["runtime"], "precision": rec["precision"],
+                      "frames": rec["val_frames"], "latency_ms_median": rec["speed"]["latency_ms"]["median"]}))
 
 
 if __name__ == "__main__":

@@ -25,6 +25,8 @@ from omegaconf import DictConfig
 
 from bench import distributed as D
 from bench.data.kitti import detections_to_kitti, select, write_label
+from bench.deploy.profile import runtime_block
+from bench.deploy.runtimes import RuntimeDetector
 from bench.eval import kitti_ap
 from bench.eval.kitti_ap import evaluate, pr_curves
 from bench.eval.recall import roi_recall, write_recall
@@ -211,9 +213,14 @@ def score_val(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str,
 
 
 def evaluate_detector(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, run_dir: Path,
-                      stop: StopRequest | None = None, ctx: D.DistContext | None = None) -> dict[str, Any] | None:
+                      stop: StopRequest | None = None, ctx: D.DistContext | None = None,
+                      predictor: torch.nn.Module | None = None) -> dict[str, Any] | None:
     """The one evaluation of a detector: predict the val split, score it (:func:`evaluate_frames`),
     time the detector, draw the plots. The loop, ``bench.eval checkpoint=...`` and the API use it.
+
+    ``predictor``: what predicts (and is timed) instead of the one ``cfg.eval.precision`` makes,
+    e.g. a :class:`bench.deploy.runtimes.RuntimeDetector` of ``model`` (its network in ONNX
+    Runtime or OpenVINO; the speed block then names the runtime, and FLOPs are ``model``'s).
 
     Returns the metrics.json blocks
     ``ap``, ``recall``, ``val_frames``, ``memory.inference``, ``speed`` and the artifacts.
@@ -225,7 +232,9 @@ def evaluate_detector(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, devi
     ctx = ctx or D.DistContext(device=device)
     e = cfg.eval
     precision = str(e.get("precision", "fp32"))
-    predictor = _predictor(model, precision, tuple(e.get("bf16_stages", DEFAULT_BF16_STAGES)))
+    given = predictor is not None
+    if predictor is None:
+        predictor = _predictor(model, precision, tuple(e.get("bf16_stages", DEFAULT_BF16_STAGES)))
     with PeakMemory(device) as mem:
         frames = _predict_val(cfg, predictor, val_ds, device, stop, ctx)
     if stop is not None and stop.requested:  # the weights are in the last checkpoint: resume re-evaluates
@@ -236,9 +245,12 @@ def evaluate_detector(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, devi
                              fov_only=e.fov_only, bootstrap=e.bootstrap, seed=cfg.seed, relaxed=e.relaxed,
                              recall_ks=e.recall_ks, recall_ious=e.recall_ious)
     clouds = [val_ds[i].points.to(device) for i in range(min(e.speed.frames, len(val_ds)))]
-    speed = measure_speed(_speed_runner(model, predictor, e.speed.fast_path), clouds, device, warmup=e.speed.warmup,
-                          iterations=e.speed.iterations, precision=precision,
-                          params=sum(p.numel() for p in model.parameters()))
+    runtime = isinstance(predictor, RuntimeDetector)
+    speed = measure_speed(predictor if given else _speed_runner(model, predictor, e.speed.fast_path), clouds, device,
+                          warmup=e.speed.warmup, iterations=e.speed.iterations, precision=precision,
+                          params=sum(p.numel() for p in model.parameters()), flops_model=model if runtime else None)
+    if runtime:
+        speed.update(runtime_block(predictor.runtime, predictor))
     artifacts = {"predictions": "predictions/", "recall_csv": "recall.csv", "recall_png": "recall.png", "bev": []}
     index = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
     for fid, pred, gt in frames[: e.bev_frames]:
