@@ -168,17 +168,27 @@ def test_auto_runtime_is_openvino_on_the_cpu_when_installed() -> None:
         assert resolve_runtime("auto", "cpu", _model("second_lite_cpu")) == "torch"
 
 
+def _openvino_has_bf16() -> bool:
+    import openvino
+
+    return "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
 @needs_ort
 @in_fresh_process
 def test_openvino_bf16_keeps_the_stages_outside_bf16_stages_in_fp32(tmp_path: Path) -> None:
     if not HAS_OV:
         pytest.skip("openvino not installed (pip install 'lidar-bench[openvino]')")
     from bench.deploy.export import export_detector
-    from bench.deploy.runtimes import build_runner
+    from bench.deploy.runtimes import UnsupportedPrecision, build_runner
 
     frame, _ = _frames()
     det = _model("pillarbin_cpu")
     export_detector(det, frame, tmp_path / "m.onnx")
+    if not _openvino_has_bf16():
+        with pytest.raises(UnsupportedPrecision, match="has no bf16"):   # not an f32 run called bf16
+            build_runner(det, "openvino", "bf16", onnx_path=tmp_path / "m.onnx", threads=1)
+        pytest.skip("this CPU has no bf16 (OpenVINO's OPTIMIZATION_CAPABILITIES lacks BF16): refused, as checked")
     runner = build_runner(det, "openvino", "bf16", onnx_path=tmp_path / "m.onnx", threads=1)
     assert runner.stage_precision == {"encoder": "fp32", "backbone": "bf16", "head": "fp32"}
     assert not runner.use_network and "network" not in runner.graphs

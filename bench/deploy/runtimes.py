@@ -102,9 +102,17 @@ def openvino_graph(path: Path, threads: int, precision: str) -> Graph:
     """An OpenVINO CPU compilation of ``path`` as ``feeds -> outputs`` (outputs share OpenVINO's
     buffers until that graph's next call, which saves copying the 80 MB backbone map)."""
     ov = _import("openvino")
-    compiled = ov.Core().compile_model(str(path), "CPU", {
+    core = ov.Core()
+    compiled = core.compile_model(str(path), "CPU", {
         "INFERENCE_PRECISION_HINT": {"fp32": "f32", "bf16": "bf16"}[precision],
         "PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads})
+    if precision == "bf16" and compiled.get_property("INFERENCE_PRECISION_HINT") != ov.Type.bf16:
+        # A CPU without AVX512-BF16 / AMX compiles the bf16 hint as f32, silently: a "bf16" row
+        # would be an fp32 one.
+        raise UnsupportedPrecision(
+            f"precision=bf16 with runtime=openvino: this CPU ({core.get_property('CPU', 'FULL_DEVICE_NAME')}, "
+            f"capabilities {core.get_property('CPU', 'OPTIMIZATION_CAPABILITIES')}) has no bf16; OpenVINO compiled "
+            f"{path.name} as {compiled.get_property('INFERENCE_PRECISION_HINT')} instead")
     request = compiled.create_infer_request()
     outputs = list(compiled.outputs)
 
