@@ -4,8 +4,10 @@
 ``quantize_static`` (QDQ format, per-channel int8 weights, uint8 activations, MinMax calibration
 on ``feeds``). Only the backbone is quantised - as only the backbone runs in bf16 by default -
 because the pillar net reads raw coordinates and the head's maps are decoded at fine resolution.
-The AP change of int8 has not been measured (no trained KITTI checkpoint here): treat int8 rows as
-speed figures with the head-map difference they report, not as validated accuracy.
+Its AP change on a val split is what ``python -m bench.eval checkpoint=... runtime=onnxruntime
+precision=int8`` measures (calibrated there on train-split frames; ``results/runtimes/run_ap.sh``);
+until a figure is committed, treat int8 rows as speed figures with the head-map difference they
+report, not as validated accuracy.
 """
 from __future__ import annotations
 
