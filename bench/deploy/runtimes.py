@@ -1,4 +1,5 @@
-"""Deployment runtimes behind one interface, for ``python -m bench.profile runtime=...``.
+"""Deployment runtimes behind one interface, for ``python -m bench.profile runtime=...`` and
+``python -m bench.eval checkpoint=... runtime=...``.
 
 ``build_runner(detector, runtime, precision, graphs, threads)`` returns what
 :func:`bench.loop.timing.measure_speed` times, with the stage methods it reads (``voxelize``,
@@ -101,9 +102,17 @@ def openvino_graph(path: Path, threads: int, precision: str) -> Graph:
     """An OpenVINO CPU compilation of ``path`` as ``feeds -> outputs`` (outputs share OpenVINO's
     buffers until that graph's next call, which saves copying the 80 MB backbone map)."""
     ov = _import("openvino")
-    compiled = ov.Core().compile_model(str(path), "CPU", {
+    core = ov.Core()
+    compiled = core.compile_model(str(path), "CPU", {
         "INFERENCE_PRECISION_HINT": {"fp32": "f32", "bf16": "bf16"}[precision],
         "PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": threads})
+    if precision == "bf16" and compiled.get_property("INFERENCE_PRECISION_HINT") != ov.Type.bf16:
+        # A CPU without AVX512-BF16 / AMX compiles the bf16 hint as f32, silently: a "bf16" row
+        # would be an fp32 one.
+        raise UnsupportedPrecision(
+            f"precision=bf16 with runtime=openvino: this CPU ({core.get_property('CPU', 'FULL_DEVICE_NAME')}, "
+            f"capabilities {core.get_property('CPU', 'OPTIMIZATION_CAPABILITIES')}) has no bf16; OpenVINO compiled "
+            f"{path.name} as {compiled.get_property('INFERENCE_PRECISION_HINT')} instead")
     request = compiled.create_infer_request()
     outputs = list(compiled.outputs)
 
@@ -216,8 +225,11 @@ class RuntimeDetector(nn.Module):
 
     @torch.inference_mode()
     def predict(self, points: Sequence[Tensor]) -> list[FramePredictions]:
+        """Detections of each cloud (N_i, 4); the graphs run batch 1, so a batch (an evaluation's
+        val loader) is run a cloud at a time."""
         det = self.detector
-        return det.postprocess(det.head.decode(self(points), det.postprocess.pre_nms_top_k))
+        return [p for cloud in points
+                for p in det.postprocess(det.head.decode(self([cloud]), det.postprocess.pre_nms_top_k))]
 
 
 def build_runner(detector: nn.Module, runtime: str, precision: str = "fp32", onnx_path: str | Path | None = None,
