@@ -196,11 +196,14 @@ def test_openvino_bf16_keeps_the_stages_outside_bf16_stages_in_fp32(tmp_path: Pa
     frame, _ = _frames()
     det = _model("pillarbin_cpu")
     export_detector(det, frame, tmp_path / "m.onnx")
-    if not _openvino_has_bf16():
-        with pytest.raises(UnsupportedPrecision, match="has no bf16"):   # not an f32 run called bf16
-            build_runner(det, "openvino", "bf16", onnx_path=tmp_path / "m.onnx", threads=1)
-        pytest.skip("this CPU has no bf16 (OpenVINO's OPTIMIZATION_CAPABILITIES lacks BF16): refused, as checked")
-    runner = build_runner(det, "openvino", "bf16", onnx_path=tmp_path / "m.onnx", threads=1)
+    try:
+        runner = build_runner(det, "openvino", "bf16", onnx_path=tmp_path / "m.onnx", threads=1)
+    except UnsupportedPrecision as err:
+        # OpenVINO compiled the bf16 hint as f32 (AVX2-only CPUs): refused, not an f32 run called
+        # bf16. An AVX-512 CPU without BF16 in OPTIMIZATION_CAPABILITIES may still compile bf16
+        # (emulated), which the assertions below then check is really bf16.
+        assert "has no bf16" in str(err) and not _openvino_has_bf16()
+        pytest.skip(f"this CPU compiles OpenVINO's bf16 hint as f32: refused, as checked ({err})")
     assert runner.stage_precision == {"encoder": "fp32", "backbone": "bf16", "head": "fp32"}
     assert not runner.use_network and "network" not in runner.graphs
     with torch.no_grad():
