@@ -39,6 +39,7 @@ from bench.loop.run import train_and_evaluate
 from bench.loop.train_speed import profile_train
 from models.build import build_detector
 from models.inference import DEFAULT_BF16_STAGES
+from models.two_stage.proposals import ProposalLayer
 
 log = logging.getLogger("bench.api")
 register_resolvers()
@@ -200,9 +201,20 @@ def evaluate(model: torch.nn.Module, dataset: Any, cfg: DictConfig, out_dir: str
                   skipped_frames={"val": block["val_skipped_frames"]})
 
 
-def eval_dir_name(runtime: str, precision: str) -> str:
-    """Default folder of an evaluation in its run: ``eval_<precision>`` (torch), ``eval_<runtime>_<precision>``."""
-    return f"eval_{precision}" if runtime == "torch" else f"eval_{runtime}_{precision}"
+def eval_dir_name(runtime: str, precision: str, num_rois: int | None = None) -> str:
+    """Default folder of an evaluation in its run: ``eval_<precision>`` (torch), ``eval_<runtime>_<precision>``,
+    with ``_rois<K>`` when only K RoIs were refined."""
+    name = f"eval_{precision}" if runtime == "torch" else f"eval_{runtime}_{precision}"
+    return name if num_rois is None else f"{name}_rois{int(num_rois)}"
+
+
+def limit_rois(model: torch.nn.Module, num_rois: int, model_name: str) -> None:
+    """Make a two-stage ``model`` refine only its first ``num_rois`` RoIs at test time."""
+    layer = getattr(model, "proposals", None)
+    if not isinstance(layer, ProposalLayer):
+        raise ValueError(f"num_rois={num_rois}: model {model_name!r} has no proposal layer; "
+                         "only two-stage detectors (e.g. pv_rcnn_pp) refine RoIs")
+    layer.set_test_rois(num_rois)
 
 
 def _runtime_predictor(loaded: Loaded, runtime: str, precision: str, stages: Sequence[str], onnx: Path | None,
@@ -229,7 +241,7 @@ def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir
                         max_frames: int | None = None, device: str = "cpu",
                         bf16_stages: Sequence[str] | None = None, runtime: str = "torch",
                         onnx: str | Path | None = None, threads: int | None = None,
-                        calibration_frames: int = 8) -> dict[str, Any]:
+                        calibration_frames: int = 8, num_rois: int | None = None) -> dict[str, Any]:
     """Evaluate a trained checkpoint on its run's val split; writes and returns ``eval.json``.
 
     The run's own ``eval`` settings apply (so torch fp32 reproduces its AP), with ``precision``
@@ -238,12 +250,15 @@ def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir
     runtime as the profile runs it (fp32 / int8 / bf16 where supported, ``bench.deploy.runtimes``;
     voxelizer and post-processing stay in torch), from the graphs of ``onnx`` (a ``bench.export``
     output of this checkpoint) or exported now. ``threads``: the runtime's threads (default torch's).
+    ``num_rois``: a two-stage detector refines only its first K RoIs (the AP-at-K-RoIs study).
     """
     check_choice(runtime, precision)
     if runtime != "torch" and engine.resolve_device(device) != "cpu":
         raise ValueError(f"runtime={runtime} runs on the CPU here; use device=cpu (got device={device})")
     loaded = load(checkpoint, device)
     cfg = loaded.cfg
+    if num_rois is not None:
+        limit_rois(loaded.model, num_rois, str(cfg.model.name))
     stages = list(bf16_stages or DEFAULT_BF16_STAGES)
     cfg.eval.precision, cfg.eval.bf16_stages, cfg.train.progress = precision, stages, False
     if max_frames is not None:
@@ -252,11 +267,11 @@ def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir
     if runtime != "torch":
         predictor, deployed = _runtime_predictor(loaded, runtime, precision, stages,
                                                  Path(onnx) if onnx else None, threads, calibration_frames)
-    out = Path(out_dir) if out_dir is not None else loaded.run_dir / eval_dir_name(runtime, precision)
+    out = Path(out_dir) if out_dir is not None else loaded.run_dir / eval_dir_name(runtime, precision, num_rois)
     report = evaluate(loaded.model, loaded.val_dataset(), cfg, out, device, predictor=predictor)
     record = {"checkpoint": loaded.checkpoint, "run_dir": str(loaded.run_dir), "model": cfg.model.name,
               "dataset": cfg.dataset.name, "runtime": runtime, "precision": precision,
-              "bf16_stages": stages if precision == "bf16" else None, "deployed": deployed,
+              "bf16_stages": stages if precision == "bf16" else None, "deployed": deployed, "num_rois": num_rois,
               "device": engine.resolve_device(device),
               "ap": report.ap, "recall": report.recall, "val_frames": report.val_frames, "memory": report.memory,
               "speed": report.speed, "artifacts": report.artifacts, "skipped_frames": report.skipped_frames}

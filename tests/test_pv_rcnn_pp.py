@@ -4,6 +4,7 @@ OpenPCDet key mapping; one tiny training through the loop."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -329,3 +330,17 @@ def test_trains_through_the_loop(tmp_path):
     assert set(rec["ap"]["Car"]["3d"]["R40"]) == {"easy", "moderate", "hard"}
     assert rec["speed"]["latency_ms"]["median"] > 0 and "roi_stage" in rec["speed"]["stages_ms"]
     assert "rois" in rec["recall"] and "pre_nms" in rec["recall"]        # recall against the number of RoIs
+    few = api.evaluate_checkpoint(run.checkpoint, num_rois=3, max_frames=2)   # AP when only 3 RoIs are refined
+    assert few["num_rois"] == 3 and Path(few["run_dir"], "eval_fp32_rois3", "eval.json").is_file()
+    assert set(few["ap"]["Car"]["3d"]["R40"]) == {"easy", "moderate", "hard"}
+
+
+def test_limit_rois_sets_the_test_count_and_refuses_a_one_stage_detector():
+    det = build_detector(compose_model("pv_rcnn_pp_cpu", TINY)).eval()
+    api.limit_rois(det, 4, "pv_rcnn_pp_cpu")
+    preds, rois = det.predict_with_proposals([_frame(0)[0]])
+    assert rois.boxes.shape == (1, 4, 7) and len(preds[0].detections.boxes) <= 4
+    api.limit_rois(det, 100, "pv_rcnn_pp_cpu")                     # more than pre-NMS top-N: NMS sees as many
+    assert det.proposals.test_numbers[:2] == (100, 100)
+    with pytest.raises(ValueError, match="'pointpillars_cpu' has no proposal layer"):
+        api.limit_rois(build_detector(compose_model("pointpillars_cpu")), 10, "pointpillars_cpu")

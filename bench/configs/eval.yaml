@@ -18,6 +18,7 @@ bf16_stages: [backbone]   # with bf16: which of encoder, backbone, head run in b
 onnx: null             # ONNX runtimes: a bench.export output of this checkpoint (null: exported now)
 threads: null          # ONNX runtimes' threads (null: torch's)
 calibration_frames: 8  # int8: calibrated on the first N train-split frames
+num_rois: null         # two-stage detectors: refine only the first K RoIs (the AP-at-K-RoIs study)
 out_dir: null          # default RUN/eval_<precision>/ (torch), RUN/eval_<runtime>_<precision>/
 max_frames: null       # first N val frames only (null: the run's own eval.max_frames)
 device: cpu            # cpu | cuda | auto

@@ -93,6 +93,14 @@ class ProposalLayer(nn.Module):
         """R, the padded RoI count of the current mode."""
         return (self.train_numbers if self.training else self.test_numbers)[1]
 
+    def set_test_rois(self, num_rois: int) -> None:
+        """Keep ``num_rois`` RoIs at test time from now on (at least as many candidates enter NMS):
+        the AP of the second stage when only K RoIs are refined (``bench.eval checkpoint=... num_rois=K``)."""
+        if int(num_rois) < 1:
+            raise ValueError(f"ProposalLayer: num_rois={num_rois} must be >= 1")
+        pre, _, iou = self.test_numbers
+        self.test_numbers = (max(pre, int(num_rois)), int(num_rois), iou)
+
     def frame(self, cand: Detections, num_rois: int | None = None) -> Detections:
         """One frame's candidates (K, 7+) -> its kept RoIs (<= R, or <= ``num_rois``), by descending score."""
         pre, post, iou = self.train_numbers if self.training else self.test_numbers
