@@ -275,3 +275,16 @@ def test_search_range_below_half_a_cell_is_rejected() -> None:
     coarse = BEVGrid(0.0, 0.0, 12.8, 12.8, 1.28, 1.28, 10, 10)
     with pytest.raises(ValueError, match="search_range"):
         BinHead(in_channels=4, grid=coarse, class_names=CLASSES, bin_width=0.2, search_range=0.4)
+
+
+@pytest.mark.parametrize("z_init", [0.0, -1.0])
+def test_z_init_is_the_z_outputs_starting_height_and_nothing_else(z_init: float) -> None:
+    torch.manual_seed(0)
+    head = BinHead(8, GRID, CLASSES, z_init=z_init)
+    ref = BinHead(8, GRID, CLASSES)
+    out = head(torch.zeros(1, 8, GRID.height, GRID.width))
+    assert torch.allclose(out.z, torch.full_like(out.z, z_init))
+    boxes = head.decode(out, top_k=5)[0].boxes
+    assert torch.allclose(boxes[:, 2], torch.full((5,), z_init))
+    # Every other output channel starts as without z_init (score-map prior, zero residuals).
+    assert torch.equal(head.conv.bias[:-1], ref.conv.bias[:-1])

@@ -78,5 +78,5 @@ def test_incompatible_choices_fail_at_construction():
                                                           "model.detector.backbone.num_upsample_filters=[8,8,8,8]"]))
     with pytest.raises(ValueError, match="layer_strides"):
         RPN(8, [1, 1], [2, 2], [8, 8], [1, 1], [8, 8])
-    with pytest.raises(KeyError, match="no 'detector' node"):
+    with pytest.raises(KeyError, match=r"no 'detector' \(or 'segmenter'\) node"):
         build_detector({"name": "x"})

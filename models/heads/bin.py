@@ -121,13 +121,17 @@ class BinHead(DenseHead):
         focal_alpha, focal_gamma: focal-loss parameters.
         smooth_l1_beta: smooth-L1 transition point.
         prior_prob: initial foreground probability of the score map (RetinaNet's bias prior).
+        z_init: box-centre height (metres) the z output starts from, as its bias. 0 starts every
+            box at the sensor's height, ~1 m above a car's centre; -1.0 is the Car anchors' centre
+            (bottom -1.78 m + 1.56 m / 2), the prior the anchor head's z residual is taken about.
     """
 
     def __init__(self, in_channels: int, grid: BEVGrid, class_names: Sequence[str], bin_width: float = 0.2,
                  search_range: float = 0.6, bin_yaw: float = 15.0, templates: bool = True,
                  size_templates: Mapping[str, Sequence[Sequence[float]]] | None = None,
                  loss_weights: Mapping[str, float] | None = None, focal_alpha: float = 0.25,
-                 focal_gamma: float = 2.0, smooth_l1_beta: float = 1.0 / 9.0, prior_prob: float = 0.01) -> None:
+                 focal_gamma: float = 2.0, smooth_l1_beta: float = 1.0 / 9.0, prior_prob: float = 0.01,
+                 z_init: float = 0.0) -> None:
         super().__init__(grid, class_names)
         self.coder = BinCoder(float(bin_width), float(search_range), float(bin_yaw))
         if 2 * self.coder.search_range < max(grid.cell_x, grid.cell_y):
@@ -153,13 +157,14 @@ class BinHead(DenseHead):
         # One fused 1x1 conv: a single GEMM over the feature map keeps the head's cost close to
         # an anchor head's.
         self.conv = nn.Conv2d(in_channels, sum(self.split_sizes), kernel_size=1)
-        self._init_weights(prior_prob)
+        self._init_weights(prior_prob, float(z_init))
 
-    def _init_weights(self, prior_prob: float) -> None:
+    def _init_weights(self, prior_prob: float, z_init: float) -> None:
         nn.init.normal_(self.conv.weight, std=0.01)
         nn.init.zeros_(self.conv.bias)
         with torch.no_grad():   # background-biased score map so the focal loss starts stable
             self.conv.bias[: len(self.class_names)] = -math.log((1 - prior_prob) / prior_prob)
+            self.conv.bias[-1] = z_init   # z is the last channel (split_sizes)
 
     @property
     def num_templates(self) -> int:

@@ -21,3 +21,4 @@ focal_alpha: 0.25
 focal_gamma: 2.0
 smooth_l1_beta: 0.1111111111111111   # 1/9, as the anchor head
 prior_prob: 0.01
+z_init: 0.0             # metres: the z output's starting bias (-1.0 = the Car anchors' centre height)
