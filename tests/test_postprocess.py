@@ -92,3 +92,13 @@ def test_postprocessor_rejects_bad_settings():
         PostProcessor(pre_nms_top_k=0)
     with pytest.raises(ValueError, match="nms_iou=1.5"):
         PostProcessor(nms_iou=1.5)
+
+
+@pytest.mark.parametrize("per_class", [False, True])
+def test_blocked_nms_is_greedy_across_block_boundaries(per_class):
+    # 300 crowded boxes in blocks of 7: most suppressions cross a block boundary.
+    boxes, scores, labels = _cluttered(300, 3)
+    lab = labels if per_class else None
+    ref = _greedy(boxes, scores, 0.1, lab)
+    assert rotated_nms(boxes, scores, 0.1, lab, block=7).tolist() == ref
+    assert rotated_nms(boxes, scores, 0.1, lab, block=1000).tolist() == ref
