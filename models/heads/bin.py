@@ -121,9 +121,11 @@ class BinHead(DenseHead):
         focal_alpha, focal_gamma: focal-loss parameters.
         smooth_l1_beta: smooth-L1 transition point.
         prior_prob: initial foreground probability of the score map (RetinaNet's bias prior).
-        z_init: box-centre height (metres) the z output starts from, as its bias. 0 starts every
-            box at the sensor's height, ~1 m above a car's centre; -1.0 is the Car anchors' centre
-            (bottom -1.78 m + 1.56 m / 2), the prior the anchor head's z residual is taken about.
+        z_init: box-centre height (metres) the z output starts from, as its bias: -1.0 is the Car
+            anchors' centre (bottom -1.78 m + 1.56 m / 2), the prior the anchor head's z residual is
+            taken about. 0 (the default until 2026-12-20) starts every box at the sensor's height,
+            ~1 m above a car's centre: at 5 CPU epochs its box centres were still 0.15-0.19 m low
+            and Car 3D AP_R40 moderate half of -1.0's (results/leaderboard_synth_10hz).
     """
 
     def __init__(self, in_channels: int, grid: BEVGrid, class_names: Sequence[str], bin_width: float = 0.2,
@@ -131,7 +133,7 @@ class BinHead(DenseHead):
                  size_templates: Mapping[str, Sequence[Sequence[float]]] | None = None,
                  loss_weights: Mapping[str, float] | None = None, focal_alpha: float = 0.25,
                  focal_gamma: float = 2.0, smooth_l1_beta: float = 1.0 / 9.0, prior_prob: float = 0.01,
-                 z_init: float = 0.0) -> None:
+                 z_init: float = -1.0) -> None:
         super().__init__(grid, class_names)
         self.coder = BinCoder(float(bin_width), float(search_range), float(bin_yaw))
         if 2 * self.coder.search_range < max(grid.cell_x, grid.cell_y):

@@ -1,7 +1,7 @@
 # @package model.head
 # Pillar-Bin's bin-based head (Drones 2025, 9, 686, Sec. 2.1.3 / Algorithm 1): per foreground
 # BEV cell, x / y offset bins over +-search_range, yaw bins over the full turn, per-class size
-# templates, a residual inside each chosen bin, z regressed directly. See models/heads/bin.py.
+# templates, a residual inside each chosen bin, z regressed directly (starting from z_init). See models/heads/bin.py.
 # Built by the detector as head(in_channels=..., grid=..., class_names=...).
 # The paper's ablation grid is these four keys: bin_width {0.1, 0.2, 0.4},
 # search_range {0.4, 0.6, 0.8, 1.0}, bin_yaw {10, 15, 30}, templates {true, false}
@@ -21,4 +21,4 @@ focal_alpha: 0.25
 focal_gamma: 2.0
 smooth_l1_beta: 0.1111111111111111   # 1/9, as the anchor head
 prior_prob: 0.01
-z_init: 0.0             # metres: the z output's starting bias (-1.0 = the Car anchors' centre height)
+z_init: -1.0            # metres: the z output's starting bias, the Car anchors' centre height (0 = the sensor's; results/leaderboard_synth_10hz)
