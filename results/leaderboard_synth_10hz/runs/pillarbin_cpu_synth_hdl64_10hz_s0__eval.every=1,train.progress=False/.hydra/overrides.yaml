@@ -1,0 +1,6 @@
+- model=pillarbin_cpu
+- seed=0
+- eval.every=1
+- threads=1
+- train.progress=False
+- results_dir=results/leaderboard_synth_10hz
