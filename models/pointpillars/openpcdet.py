@@ -21,7 +21,7 @@ import os
 from typing import Any, Mapping
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from models.build import build_detector, compose_model
 from models.detector import Detector
@@ -78,6 +78,25 @@ def _read_state(path_or_state: str | os.PathLike | Mapping[str, Any], weights_on
     return state
 
 
+def check_against(model: nn.Module, mapped: Mapping[str, Tensor], unknown: list[str]) -> None:
+    """Raise :class:`CheckpointMismatchError` listing the unexpected, missing and mis-shaped keys
+    of a mapped OpenPCDet state dict against ``model`` (``unknown``: keys the mapping could not place)."""
+    ours = model.state_dict()
+    missing = sorted(k for k in ours if k not in mapped)
+    unknown = list(unknown) + sorted(k for k in mapped if k not in ours)
+    shapes = sorted(f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(ours[k].shape)}"
+                    for k, v in mapped.items() if k in ours and tuple(v.shape) != tuple(ours[k].shape))
+    parts = []
+    if unknown:
+        parts.append(f"unexpected keys ({len(unknown)}): {', '.join(unknown)}")
+    if missing:
+        parts.append(f"missing keys ({len(missing)}): {', '.join(missing)}")
+    if shapes:
+        parts.append(f"shape mismatches ({len(shapes)}): {'; '.join(shapes)}")
+    if parts:
+        raise CheckpointMismatchError(f"OpenPCDet checkpoint does not match model={model.name}: " + " | ".join(parts))
+
+
 def load_openpcdet(path_or_state_dict: str | os.PathLike | Mapping[str, Any], weights_only: bool = True,
                    overrides: list[str] | None = None) -> Detector:
     """Build the KITTI PointPillars (``model=pointpillars``) from an OpenPCDet checkpoint of
@@ -93,20 +112,7 @@ def load_openpcdet(path_or_state_dict: str | os.PathLike | Mapping[str, Any], we
     state = _read_state(path_or_state_dict, weights_only)
     model = build_detector(compose_model("pointpillars", overrides))
     mapped, unknown = map_openpcdet_state_dict(state)
-    ours = model.state_dict()
-    missing = sorted(k for k in ours if k not in mapped)
-    unknown += sorted(k for k in mapped if k not in ours)
-    shapes = sorted(f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(ours[k].shape)}"
-                    for k, v in mapped.items() if k in ours and tuple(v.shape) != tuple(ours[k].shape))
-    if missing or unknown or shapes:
-        parts = []
-        if unknown:
-            parts.append(f"unexpected keys ({len(unknown)}): {', '.join(unknown)}")
-        if missing:
-            parts.append(f"missing keys ({len(missing)}): {', '.join(missing)}")
-        if shapes:
-            parts.append(f"shape mismatches ({len(shapes)}): {'; '.join(shapes)}")
-        raise CheckpointMismatchError("OpenPCDet checkpoint does not match model=pointpillars: " + " | ".join(parts))
+    check_against(model, mapped, unknown)
     model.load_state_dict(mapped, strict=True)
     return model.eval()
 

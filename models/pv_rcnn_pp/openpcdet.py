@@ -29,7 +29,7 @@ from typing import Any, Mapping, Sequence
 from torch import Tensor
 
 from models.build import build_detector, compose_model
-from models.pointpillars.openpcdet import OPENPCDET_IGNORED_KEYS, CheckpointMismatchError, _read_state
+from models.pointpillars.openpcdet import OPENPCDET_IGNORED_KEYS, _read_state, check_against
 from models.pv_rcnn_pp.detector import PVRCNNPlusPlus
 
 OPENPCDET_SA_LAYERS = ("x_conv3", "x_conv4")
@@ -81,24 +81,6 @@ def map_openpcdet_state_dict(state: Mapping[str, Tensor], sa_layers: Sequence[st
         else:
             mapped[ours] = value
     return mapped, unknown
-
-
-def check_against(model: PVRCNNPlusPlus, mapped: Mapping[str, Tensor], unknown: list[str]) -> None:
-    """Raise :class:`CheckpointMismatchError` listing unexpected, missing and mis-shaped keys."""
-    ours = model.state_dict()
-    missing = sorted(k for k in ours if k not in mapped)
-    unknown = list(unknown) + sorted(k for k in mapped if k not in ours)
-    shapes = sorted(f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(ours[k].shape)}"
-                    for k, v in mapped.items() if k in ours and tuple(v.shape) != tuple(ours[k].shape))
-    parts = []
-    if unknown:
-        parts.append(f"unexpected keys ({len(unknown)}): {', '.join(unknown)}")
-    if missing:
-        parts.append(f"missing keys ({len(missing)}): {', '.join(missing)}")
-    if shapes:
-        parts.append(f"shape mismatches ({len(shapes)}): {'; '.join(shapes)}")
-    if parts:
-        raise CheckpointMismatchError(f"OpenPCDet checkpoint does not match model={model.name}: " + " | ".join(parts))
 
 
 def load_openpcdet_into(model: PVRCNNPlusPlus, path_or_state_dict: str | os.PathLike | Mapping[str, Any],
