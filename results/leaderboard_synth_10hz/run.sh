@@ -20,4 +20,5 @@ wait
 # second seeds, as far as the session allowed
 python -m bench.train model=pointpillars_cpu seed=1 $COMMON
 python -m bench.train model=pillarbin_cpu model.head.z_init=-1.0 seed=1 $COMMON
+python -m bench.train model=second_lite_cpu seed=1 $COMMON
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15]"
