@@ -41,19 +41,8 @@ class Detector(nn.Module):
                  backbone: nn.Module | Callable[..., nn.Module], head: Callable[..., nn.Module],
                  postprocess: nn.Module, name: str = "detector") -> None:
         super().__init__()
-        if not isinstance(backbone, nn.Module):
-            backbone = _build_backbone(backbone, encoder.out_channels)
-        if encoder.out_channels != backbone.in_channels:
-            raise ValueError(f"encoder.out_channels={encoder.out_channels} does not match "
-                             f"backbone.in_channels={backbone.in_channels}")
+        backbone = fit_backbone(backbone, encoder)
         g = encoder.grid
-        # The backbone's levels must tile the encoder's map exactly, or the head's grid (derived
-        # below) would not match the map it receives.
-        down = int(getattr(backbone, "max_downsample", backbone.stride))
-        if g.width % down or g.height % down:
-            raise ValueError(f"encoder grid (H={g.height}, W={g.width}) is not divisible by the backbone's "
-                             f"downsampling {down} (stride {backbone.stride}); change point_cloud_range, "
-                             f"voxel_size or the backbone's layer_strides")
         self.name = name
         self.class_names = list(class_names)
         self.voxelizer, self.encoder, self.backbone = voxelizer, encoder, backbone
@@ -103,6 +92,23 @@ class Detector(nn.Module):
     @torch.no_grad()
     def predict(self, points: Sequence[Tensor]) -> list[FramePredictions]:
         return self.postprocess(self.head.decode(self(points), self.postprocess.pre_nms_top_k))
+
+
+def fit_backbone(backbone: nn.Module | Callable[..., nn.Module], encoder: nn.Module) -> nn.Module:
+    """The backbone built for (or checked against) ``encoder``: its input width must be the
+    encoder's output width, and its levels must tile the encoder's grid exactly, or the grid of
+    the maps it returns would not be the one derived from it."""
+    if not isinstance(backbone, nn.Module):
+        backbone = _build_backbone(backbone, encoder.out_channels)
+    if encoder.out_channels != backbone.in_channels:
+        raise ValueError(f"encoder.out_channels={encoder.out_channels} does not match "
+                         f"backbone.in_channels={backbone.in_channels}")
+    g, down = encoder.grid, int(getattr(backbone, "max_downsample", backbone.stride))
+    if g.width % down or g.height % down:
+        raise ValueError(f"encoder grid (H={g.height}, W={g.width}) is not divisible by the backbone's "
+                         f"downsampling {down} (stride {backbone.stride}); change point_cloud_range, "
+                         f"voxel_size or the backbone's layer_strides")
+    return backbone
 
 
 def _build_backbone(factory: Callable[..., nn.Module], in_channels: int) -> nn.Module:

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from models.detector import _build_backbone
+from models.detector import fit_backbone
 
 
 def _mlp(channels: Sequence[int]) -> nn.Sequential:
@@ -56,15 +56,7 @@ class PillarSegmenter(nn.Module):
                  head_channels: Sequence[int] = (64,), class_weights: Sequence[float] | None = None,
                  num_point_features: int = 4, name: str = "segmenter") -> None:
         super().__init__()
-        if not isinstance(backbone, nn.Module):
-            backbone = _build_backbone(backbone, encoder.out_channels)
-        if encoder.out_channels != backbone.in_channels:
-            raise ValueError(f"encoder.out_channels={encoder.out_channels} does not match "
-                             f"backbone.in_channels={backbone.in_channels}")
-        g, down = encoder.grid, int(getattr(backbone, "max_downsample", backbone.stride))
-        if g.width % down or g.height % down:
-            raise ValueError(f"encoder grid (H={g.height}, W={g.width}) is not divisible by the backbone's "
-                             f"downsampling {down}; change point_cloud_range, voxel_size or layer_strides")
+        backbone = fit_backbone(backbone, encoder)
         if class_weights is not None and len(class_weights) != len(class_names):
             raise ValueError(f"class_weights={list(class_weights)} has {len(class_weights)} values for "
                              f"{len(class_names)} classes {list(class_names)}")
