@@ -38,7 +38,9 @@ def run(cfg: DictConfig) -> dict:
     source = load_weights(model, str(cfg.checkpoint)) if cfg.checkpoint else f"random weights (seed {cfg.seed})"
     model = model.eval()
     synthetic = {"frames": 1, "sensor": "hdl64", "seed": int(cfg.seed)}
-    clouds, frames = load_clouds(cfg.points, synthetic, list(cfg.model.point_cloud_range))
+    # Painted detectors (SeSame) take x, y, z, r + a class one-hot: the trace frame is painted too.
+    features = int(cfg.model.get("num_point_features", 4))
+    clouds, frames = load_clouds(cfg.points, synthetic, list(cfg.model.point_cloud_range), features)
     out = Path(to_absolute_path(str(cfg.out)))
     manifest = export_detector(model, clouds[0], out, stages=bool(cfg.stages), opset=int(cfg.opset))
     manifest.update(weights=source, traced_on=frames)

@@ -127,6 +127,34 @@ def test_export_command_writes_the_graphs_and_manifest(tmp_path: Path) -> None:
 
 
 @needs_ort
+def test_export_command_traces_a_painted_detector_on_a_painted_frame(tmp_path: Path) -> None:
+    """SeSame takes x, y, z, r + a 4-class one-hot: the synthetic trace frame is painted with the
+    simulator's semantics, and the graphs equal torch on it."""
+    from bench.configs import compose
+    from bench.export import run
+
+    out = tmp_path / "sesame.onnx"
+    manifest = run(compose("export", ["model=sesame_pillar_cpu", f"out={out}", "stages=false"]))
+    assert manifest["verify"]["passed"], manifest["verify"]   # before: a 4-feature frame, a shape error
+
+
+def test_two_stage_export_says_the_second_stage_stays_in_torch_and_runtimes_refuse_it(tmp_path: Path) -> None:
+    """PV-RCNN++'s graphs end at its proposal maps: the manifest names the second stage as torch's,
+    and a runtime refuses the detector rather than returning first-stage boxes as its detections."""
+    from bench.deploy.export import export_detector
+    from bench.deploy.runtimes import build_runner
+
+    det = build_detector(compose_model("pv_rcnn_pp_cpu")).eval()
+    pts = torch.rand(4000, 4) * torch.tensor([60.0, 60.0, 3.0, 1.0]) + torch.tensor([2.0, -30.0, -2.5, 0.0])
+    manifest = export_detector(det, pts, tmp_path / "pv.onnx", stages=False)
+    assert "second_stage" in manifest["torch_stages"]
+    with pytest.raises(ValueError, match="two-stage detector.*runtime=torch"):
+        build_runner(det, "onnxruntime", onnx_path=tmp_path / "pv.onnx")
+    single = export_detector(_model("pointpillars_cpu"), pts, tmp_path / "pp.onnx", stages=False)
+    assert "second_stage" not in single["torch_stages"]
+
+
+@needs_ort
 def test_profile_cli_times_onnxruntime_on_the_real_frame(tmp_path: Path) -> None:
     _frames()
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}

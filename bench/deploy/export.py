@@ -20,6 +20,9 @@ What does not export, and runs in torch in every runtime's pipeline (so all runt
 * spconv's sparse middle (SECOND-lite, CenterPoint): ``SubMConv3d`` / ``SparseConv3d`` are
   custom C++ kernels with rule generation (hash tables over active sites) and have no ONNX
   symbolic; the dense part after it (RPN + head) exports;
+* a two-stage detector's second stage (PV-RCNN++: keypoint sampling, VectorPool, RoI-grid
+  pooling, the RoI head): the graphs end at the first stage's proposal maps, and
+  :mod:`bench.deploy.runtimes` refuses to run such a detector in ONNX Runtime or OpenVINO;
 * post-processing (top-K decode, NMS, the detection cap): data-dependent loops over score
   thresholds and rotated-IoU NMS; it is a few ms of the frame and stays in torch.
 
@@ -52,6 +55,9 @@ NOT_EXPORTED = {
                 "grids; runs in torch before the graphs",
     "postprocess": "top-K decode and rotated-IoU NMS with data-dependent sizes; runs in torch after the graphs",
 }
+SECOND_STAGE_REASON = ("the second stage (sectorized farthest-point keypoint sampling, VectorPool and RoI-grid "
+                       "pooling, whose neighbour counts are data-dependent, and the RoI head on the kept RoIs); "
+                       "the graphs hold the first stage only (its proposal maps)")
 SPCONV_REASON = ("spconv's sparse convolutions (SubMConv3d / SparseConv3d) are custom C++ kernels with "
                  "hash-table rule generation and no ONNX symbolic; the encoder runs in torch (spconv)")
 
@@ -152,6 +158,11 @@ def encoder_exports(detector: nn.Module) -> bool:
     return isinstance(detector.encoder, PillarEncoder)
 
 
+def has_second_stage(detector: nn.Module) -> bool:
+    """True for two-stage detectors (PV-RCNN++): their exported graphs end at the proposals."""
+    return callable(getattr(detector, "second_stage", None))
+
+
 def example_inputs(detector: nn.Module, points: Tensor) -> dict[str, tuple[Tensor, ...]]:
     """Each stage graph's example inputs on ``points`` (N, 4), from the torch stages themselves."""
     with torch.no_grad():
@@ -210,7 +221,8 @@ def export_detector(detector: nn.Module, points: Tensor, out: str | Path, stages
         add("backbone", detector.backbone, inputs["backbone"], Path(f"{stem}.backbone.onnx"), ("bev",),
             ("features",), False)
         add("head", head, inputs["head"], Path(f"{stem}.head.onnx"), ("features",), sig.exported, False)
-    torch_stages = {**NOT_EXPORTED, **({} if pillar else {"encode": SPCONV_REASON})}
+    torch_stages = {**NOT_EXPORTED, **({} if pillar else {"encode": SPCONV_REASON}),
+                    **({"second_stage": SECOND_STAGE_REASON} if has_second_stage(detector) else {})}
     manifest = {"model": getattr(detector, "name", type(detector).__name__), "opset": opset, "batch_size": 1,
                 "graphs": graphs, "head": {"output_type": sig.output_type.__name__, "exported": list(sig.exported),
                                            "torch_side": sig.torch_side},

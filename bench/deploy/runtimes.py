@@ -38,9 +38,11 @@ import torch
 from torch import Tensor, nn
 
 from bench.deploy.export import (
+    SECOND_STAGE_REASON,
     VOXEL_INPUTS,
     encoder_exports,
     example_inputs,
+    has_second_stage,
     head_signature,
     load_manifest,
     torch_reference,
@@ -138,6 +140,9 @@ class RuntimeDetector(nn.Module):
         check_choice(runtime, precision)
         if runtime == "torch":
             raise ValueError("RuntimeDetector runs exported graphs; runtime=torch is models.inference.InferenceDetector")
+        if has_second_stage(detector):   # its graphs end at the proposals: their boxes are not its detections
+            raise ValueError(f"runtime={runtime}: {getattr(detector, 'name', type(detector).__name__)} is a two-stage "
+                             f"detector; not exported is {SECOND_STAGE_REASON}; use runtime=torch")
         self.detector = detector.eval()
         self.runtime, self.precision = runtime, precision
         self.threads = int(threads or torch.get_num_threads())
