@@ -125,6 +125,33 @@ def test_train_step_pointpillars_cpu(benchmark, points):
     assert torch.isfinite(benchmark(step))
 
 
+@pytest.mark.benchmark(group="train-step-memory-sampler")
+@pytest.mark.parametrize("sampler", ["off", "list_children_every_sample", "list_children_every_1s"])
+def test_train_step_under_peak_memory(benchmark, points, sampler):
+    """What the loop's RSS sampler (bench.loop.memory.PeakMemory, open for the whole training
+    phase) costs a pointpillars_cpu training step: listing the children at every 10 ms sample (the
+    old sampler: a scan of every process on the machine) against once a second (the sampler now)."""
+    from contextlib import nullcontext
+
+    from bench.loop.memory import PeakMemory
+
+    torch.manual_seed(0)
+    det = build_detector(compose_model("pointpillars_cpu")).train()
+    opt = torch.optim.AdamW(det.parameters(), lr=1e-3)
+    boxes, labels = torch.tensor([[20.0, 2.0, -0.9, 3.9, 1.6, 1.56, 0.3]]), torch.tensor([0])
+
+    def step():
+        loss = det.loss([points, points.flip(0)], [boxes, boxes], [labels, labels])["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.detach()
+    every = {"off": None, "list_children_every_sample": 0.0, "list_children_every_1s": 1.0}[sampler]
+    with nullcontext() if every is None else PeakMemory(children_every_s=every):
+        step()
+        assert torch.isfinite(benchmark(step))
+
+
 @pytest.mark.benchmark(group="voxelize-sort-kitti")
 @pytest.mark.parametrize("impl", ["radix", "torch"])
 def test_voxel_key_sort(benchmark, points, impl):

@@ -61,3 +61,27 @@ def test_cli_profiles_a_real_frame_into_its_run_folder(tmp_path: Path, kitti_fra
     bad = subprocess.run([sys.executable, "-m", "bench.profile", "precision=fp8", f"results_dir={tmp_path / 'r2'}",
                           f"points={kitti_frame_file}"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "fp32, bf16" in bad.stderr
+
+
+def test_peak_memory_sees_a_child_and_lists_children_once_a_second(monkeypatch) -> None:
+    """PeakMemory counts a child process's RSS, and lists the children (a scan of every process on
+    the machine) once per ``children_every_s``, not at every 10 ms sample."""
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    from bench.loop.memory import PeakMemory
+
+    calls = []
+    real = psutil.Process.children
+    monkeypatch.setattr(psutil.Process, "children", lambda self, **kw: calls.append(1) or real(self, **kw))
+    child = subprocess.Popen([sys.executable, "-c", "import time; b = bytearray(300 << 20); time.sleep(3)"])
+    try:
+        with PeakMemory(children_every_s=0.5) as mem:
+            time.sleep(1.6)
+    finally:
+        child.kill()
+    assert mem.as_dict()["cpu_children_rss_peak_mb"] > 250
+    assert 3 <= len(calls) <= 6     # t=0, 0.5, 1.0, 1.5 (+ the final one at exit), not ~160

@@ -3,7 +3,11 @@
 ``psutil`` gives the current RSS only and the kernel's ``ru_maxrss`` is a lifetime peak that
 cannot be reset, so :class:`PeakMemory` samples RSS on a background thread (default every
 10 ms) between ``__enter__`` and ``__exit__`` - the main process, and separately the sum over its
-children (DataLoader workers). CUDA peaks come from ``torch.cuda.max_memory_allocated`` /
+children (DataLoader workers). Listing the children scans every process of the machine (psutil
+reads each ``/proc/<pid>/stat``: 4.6 ms with 75 processes, measured here), which at every 10 ms
+sample took a third of a core and the GIL from the training it measured; so the list is
+refreshed every ``children_every_s`` (1 s) and only the listed children's RSS is read per sample
+(0.02 ms each). CUDA peaks come from ``torch.cuda.max_memory_allocated`` /
 ``max_memory_reserved`` after a reset at ``__enter__``.
 
 :meth:`PeakMemory.as_dict` returns, in MiB::
@@ -14,6 +18,7 @@ children (DataLoader workers). CUDA peaks come from ``torch.cuda.max_memory_allo
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 import psutil
@@ -25,10 +30,13 @@ MIB = 1024.0 * 1024.0
 class PeakMemory:
     """Sample the peak RSS of this process (and its children) while the context is open."""
 
-    def __init__(self, device: str = "cpu", interval_s: float = 0.01) -> None:
+    def __init__(self, device: str = "cpu", interval_s: float = 0.01, children_every_s: float = 1.0) -> None:
         self.device = device
         self.interval_s = interval_s
+        self.children_every_s = children_every_s
         self._proc = psutil.Process()
+        self._children: list[psutil.Process] = []
+        self._children_listed_at = -float("inf")
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.start_rss = 0
@@ -37,13 +45,22 @@ class PeakMemory:
         self.cuda_allocated: int | None = None
         self.cuda_reserved: int | None = None
 
-    def _sample(self) -> None:
+    def _sample(self, relist: bool = False) -> None:
         rss = self._proc.memory_info().rss
         self.peak_rss = max(self.peak_rss, rss)
-        try:
-            children = sum(c.memory_info().rss for c in self._proc.children(recursive=True))
-        except psutil.Error:  # a worker exited between listing and reading
-            children = 0
+        now = time.monotonic()
+        if relist or now - self._children_listed_at >= self.children_every_s:
+            try:
+                self._children = self._proc.children(recursive=True)
+            except psutil.Error:
+                self._children = []
+            self._children_listed_at = now
+        children = 0
+        for c in self._children:
+            try:
+                children += c.memory_info().rss
+            except psutil.Error:  # a worker that exited since it was listed
+                pass
         self.peak_children_rss = max(self.peak_children_rss, children)
 
     def _run(self) -> None:
@@ -56,6 +73,7 @@ class PeakMemory:
             torch.cuda.reset_peak_memory_stats()
         self.start_rss = self._proc.memory_info().rss
         self.peak_rss = self.start_rss
+        self._children_listed_at = -float("inf")   # list the children at the first sample
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="peak-rss", daemon=True)
         self._thread.start()
@@ -65,7 +83,7 @@ class PeakMemory:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        self._sample()
+        self._sample(relist=True)
         if self._uses_cuda():
             torch.cuda.synchronize()
             self.cuda_allocated = torch.cuda.max_memory_allocated()
