@@ -167,3 +167,15 @@ def test_loader_failure_after_a_stop_request_stops_cleanly() -> None:
     with pytest.raises(RuntimeError, match="killed by signal"):
         engine.train_one_epoch(model, loader(False), opt, sched, device="cpu", epoch=0, num_batches=4, stop=stop,
                                progress=False)
+
+
+def test_run_name_suffix_of_a_long_override_fits_a_folder_name() -> None:
+    """An override naming a file deep in a run folder would make a run name over the 255 bytes a
+    folder name may have: the suffix is cut and hashed, short suffixes stay readable and whole."""
+    from bench.configs import RUN_SUFFIX_MAX, run_suffix
+
+    assert run_suffix("") == ""
+    assert run_suffix("model/head=center,seed=1") == "__model.head=center,seed=1"
+    deep = "dataset.paint.checkpoint=results/x/segmentation/runs/" + "seg_pillar_cpu_s0__eval.every=null," * 6 + "e.pt"
+    a, b = run_suffix(deep + ",eval.every=1"), run_suffix(deep + ",eval.every=2")
+    assert len(a) <= RUN_SUFFIX_MAX and a != b and a.startswith("__dataset.paint.checkpoint=results.x.")

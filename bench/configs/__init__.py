@@ -2,6 +2,7 @@
 ``-e`` gives working commands). ``configs/`` at the repository root links here."""
 from __future__ import annotations
 
+import hashlib
 import re
 from pathlib import Path
 from typing import Sequence
@@ -33,8 +34,24 @@ def register_resolvers() -> None:
     if not OmegaConf.has_resolver("run_name_excluded"):
         OmegaConf.register_new_resolver("run_name_excluded", lambda: list(RUN_NAME_EXCLUDED))
     if not OmegaConf.has_resolver("run_suffix"):
-        OmegaConf.register_new_resolver(
-            "run_suffix", lambda s: "" if not s else "__" + re.sub(r"[^A-Za-z0-9=,._+-]", ".", str(s)))
+        OmegaConf.register_new_resolver("run_suffix", run_suffix)
+
+
+RUN_SUFFIX_MAX = 160
+"""Longest run-name suffix kept whole: a folder name may have 255 bytes, and an override naming a
+file (``dataset.paint.checkpoint=results/runs/.../epoch_005.pt``) can exceed it on its own."""
+
+
+def run_suffix(overrides: str) -> str:
+    """'' or ``__<overrides>`` with '/' and other unsafe characters made '.'; a suffix longer than
+    :data:`RUN_SUFFIX_MAX` keeps its first 140 characters and a hash of the whole (so two long
+    override lists still name two folders)."""
+    if not overrides:
+        return ""
+    s = re.sub(r"[^A-Za-z0-9=,._+-]", ".", str(overrides))
+    if len(s) > RUN_SUFFIX_MAX:
+        s = s[:140] + "~" + hashlib.sha1(s.encode()).hexdigest()[:12]
+    return "__" + s
 
 
 def _device_kind(name: str) -> str:
