@@ -139,3 +139,27 @@ def test_leaderboard_shows_the_rois_table_for_two_stage_runs_only(tmp_path: Path
     (only_one / rec["run_name"]).mkdir(parents=True)
     (only_one / rec["run_name"] / "metrics.json").write_text(json.dumps(rec))
     assert "recall_rois" not in lb.build(tmp_path / "one").tables
+
+
+def test_leaderboard_shows_ap_when_only_k_rois_are_refined(tmp_path: Path):
+    """``bench.eval num_rois=K`` writes <run>/eval_fp32_rois<K>/eval.json; the leaderboard's
+    ``ap_vs_rois`` table reads them (Car 3D R40 moderate by default) beside the run's own AP, and
+    names an unreadable one."""
+    from fixtures.fixture_runs import ap_block
+
+    runs = tmp_path / "results" / "runs"
+    two, one = completed("pv_rcnn_pp_cpu", 0, 60.0, 3.0), completed("pointpillars_cpu", 0, 65.0, 20.0)
+    for rec in (two, one):
+        (runs / rec["run_name"]).mkdir(parents=True)
+        (runs / rec["run_name"] / "metrics.json").write_text(json.dumps(rec))
+    for k, base in ((10, 40.0), (50, 58.0)):      # Car 3D R40 moderate = base - 5
+        d = runs / two["run_name"] / f"eval_fp32_rois{k}"
+        d.mkdir()
+        (d / "eval.json").write_text(json.dumps({"num_rois": k, "ap": ap_block(base)}))
+    table = lb.build(tmp_path / "results").tables["ap_vs_rois"][1]
+    assert list(table["configuration"]) == ["pv_rcnn_pp_cpu@synth_hdl64"]
+    assert table["K=10"][0].startswith("35.00") and table["K=50"][0].startswith("53.00")
+    assert table["run's own"][0].startswith("55.00")
+    (runs / two["run_name"] / "eval_fp32_rois10" / "eval.json").write_text("{")
+    with pytest.raises(ValueError, match="eval_fp32_rois10/eval.json"):
+        lb.build(tmp_path / "results")

@@ -19,6 +19,8 @@ Tables (Markdown ``leaderboard.md``, LaTeX ``leaderboard.tex``, one CSV per tabl
 * ``recall``: RoI recall vs number of candidates K (pre-NMS by default, 3D IoU 0.7);
 * ``recall_rois``: for two-stage detectors only (runs with a ``recall.rois`` block), recall among
   the first K RoIs the first stage keeps (the PV-RCNN++ paper's recall against RoIs);
+* ``ap_vs_rois``: for two-stage runs evaluated with ``bench.eval num_rois=K`` (their
+  ``eval_fp32_rois<K>/eval.json``), the main figure when only K RoIs are refined;
 * ``ablation_<experiment>``: runs launched with ``experiment=...``, one column per swept key;
 * ``noise``: every pair of rows compared on the main figure (Car 3D moderate by default): a
   difference is called real only when it exceeds the sum of both rows' noise half-widths (the
@@ -71,6 +73,7 @@ def load_runs(results_dir: Path) -> tuple[list[dict[str, Any]], list[dict[str, A
             others.append({"run_name": path.parent.name, "status": "unreadable", "error": {"message": str(e)}})
             continue
         rec.setdefault("run_name", path.parent.name)
+        rec["_dir"] = str(path.parent)          # where its other evaluations (eval_*/eval.json) lie
         if rec.get("status") == "completed" and rec.get("ap"):
             done.append(rec)
         else:
@@ -323,6 +326,41 @@ def equal_budget_table(groups: Sequence[Group], main: dict[str, str], ap_set: st
     return pd.DataFrame(rows)
 
 
+def _rois_evaluations(run: dict[str, Any]) -> dict[int, dict[str, Any]]:
+    """{K: eval.json} of a run's ``bench.eval num_rois=K`` evaluations (``<run>/eval_fp32_rois<K>/``)."""
+    out = {}
+    for path in sorted(Path(run.get("_dir", "")).glob("eval_fp32_rois*/eval.json")) if run.get("_dir") else []:
+        k = path.parent.name.removeprefix("eval_fp32_rois")
+        if not k.isdigit():
+            continue
+        try:
+            out[int(k)] = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: unreadable evaluation ({e}); rerun python -m bench.eval ... num_rois={k}") from e
+    return out
+
+
+def rois_ap_table(groups: Sequence[Group], main: dict[str, str], ap_set: str) -> pd.DataFrame:
+    """Two-stage configurations: the main figure when the second stage refines only the first K
+    RoIs (``python -m bench.eval checkpoint=... num_rois=K``), mean ± sd over the seeds evaluated
+    at K, beside the run's own figure (its test-time RoI count); '-' where no seed was."""
+    rows = []
+    for g in groups:
+        per_run = [_rois_evaluations(r) for r in g.runs]
+        ks = sorted(set().union(*per_run))
+        if not ks:
+            continue
+        row: dict[str, Any] = {"configuration": g.label, "seeds": len(g.runs)}
+        for k in ks:
+            recs = [e[k] for e in per_run if k in e]
+            keys = (main["cls"], main["metric"], ap_set, main["difficulty"])
+            row[f"K={k}"] = stat([_dig(r, "ap", *keys) for r in recs],
+                                 [_dig(r, "ap", "intervals", *keys) for r in recs]).text()
+        row["run's own"] = ap_stat(g, main["cls"], main["metric"], ap_set, main["difficulty"]).text()
+        rows.append(row)
+    return pd.DataFrame(rows).fillna("-")
+
+
 def _swept(overrides: Sequence[str]) -> dict[str, str]:
     out = {}
     for o in overrides:
@@ -467,6 +505,10 @@ def build(results_dir: Path, ap_set: str = "R40", metrics: Sequence[str] = ("3d"
         tables["recall_rois"] = (f"Recall (%) among a two-stage detector's first K RoIs ({recall['metric']} IoU "
                                  f"{recall['iou']})", disp)
         longs.append(lng)
+    rois_ap = rois_ap_table(groups, main, ap_set)
+    if not rois_ap.empty:
+        tables["ap_vs_rois"] = (f"{main['cls']} {main['metric']} {main['difficulty']} ({ap_set}) when the second stage "
+                                f"refines only the first K RoIs (python -m bench.eval ... num_rois=K)", rois_ap)
     for name, df in ablation_tables(groups, main, ap_set).items():
         tables[name] = (f"Ablation {name.removeprefix('ablation_')} ({ap_set}, %)", df)
     tables["noise"] = (f"Which differences are real: {main['cls']} {main['metric']} {main['difficulty']} "
