@@ -108,12 +108,13 @@ def test_network_forward_eager_fp32(benchmark, points):
 
 
 @pytest.mark.benchmark(group="train-step-pointpillars_cpu-b2", min_rounds=3)
-def test_train_step_pointpillars_cpu(benchmark, points):
+def pointpillars_cpu_train_step(points: torch.Tensor):
+    """One pointpillars_cpu training step at batch 2 (the frame and its mirror, one Car box),
+    as a closure returning the detached loss."""
     torch.manual_seed(0)
     det = build_detector(compose_model("pointpillars_cpu")).train()
     opt = torch.optim.AdamW(det.parameters(), lr=1e-3)
-    boxes = torch.tensor([[20.0, 2.0, -0.9, 3.9, 1.6, 1.56, 0.3]])
-    labels = torch.tensor([0])
+    boxes, labels = torch.tensor([[20.0, 2.0, -0.9, 3.9, 1.6, 1.56, 0.3]]), torch.tensor([0])
 
     def step():
         loss = det.loss([points, points.flip(0)], [boxes, boxes], [labels, labels])["loss"]
@@ -121,6 +122,11 @@ def test_train_step_pointpillars_cpu(benchmark, points):
         loss.backward()
         opt.step()
         return loss.detach()
+    return step
+
+
+def test_train_step_pointpillars_cpu(benchmark, points):
+    step = pointpillars_cpu_train_step(points)
     step()
     assert torch.isfinite(benchmark(step))
 
@@ -135,17 +141,7 @@ def test_train_step_under_peak_memory(benchmark, points, sampler):
 
     from bench.loop.memory import PeakMemory
 
-    torch.manual_seed(0)
-    det = build_detector(compose_model("pointpillars_cpu")).train()
-    opt = torch.optim.AdamW(det.parameters(), lr=1e-3)
-    boxes, labels = torch.tensor([[20.0, 2.0, -0.9, 3.9, 1.6, 1.56, 0.3]]), torch.tensor([0])
-
-    def step():
-        loss = det.loss([points, points.flip(0)], [boxes, boxes], [labels, labels])["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return loss.detach()
+    step = pointpillars_cpu_train_step(points)
     every = {"off": None, "list_children_every_sample": 0.0, "list_children_every_1s": 1.0}[sampler]
     with nullcontext() if every is None else PeakMemory(children_every_s=every):
         step()
