@@ -1,0 +1,4 @@
+- model=pointpillars_cpu
+- runtime=torch
+- threads=1
+- results_dir=results/leaderboard_synth_10hz

@@ -1,0 +1,8 @@
+- model=sesame_pillar_cpu
+- dataset=synth_painted_pred
+- dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt
+- seed=0
+- eval.every=1
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz
