@@ -21,4 +21,33 @@ wait
 python -m bench.train model=pointpillars_cpu seed=1 $COMMON
 python -m bench.train model=pillarbin_cpu model.head.z_init=-1.0 seed=1 $COMMON
 python -m bench.train model=second_lite_cpu seed=1 $COMMON
+# 2026-12-21 (after the memory-sampler fix, 06351bf): two queues side by side again.
+# queue A: PV-RCNN++ (3 epochs: 5 did not fit the session at 6-10 s a step); then, beside the
+# next runs, its AP when only K RoIs are refined; a third Pillar-Bin seed; SeSame-voxel on
+# ground-truth semantics
+PV="$R/runs/pv_rcnn_pp_cpu_synth_hdl64_10hz_s0__eval.every=1,train.epochs=3,train.progress=false"
+(python -m bench.train model=pv_rcnn_pp_cpu seed=0 train.epochs=3 $COMMON
+ (for K in 10 20 100; do python -m bench.eval "checkpoint='$PV/checkpoints/epoch_003.pt'" num_rois=$K threads=1; done) &
+ python -m bench.train model=pillarbin_cpu model.head.z_init=-1.0 seed=2 $COMMON
+ python -m bench.train model=sesame_voxel_cpu dataset=synth_painted_gt seed=0 $COMMON
+ wait) &
+# queue B: the segmentation network, SeSame-pillar on its predicted painting (the checkpoint is
+# copied to a short path: the run name carries it), a third PointPillars seed, PointPillars at
+# OpenPCDet's 0.16 m pillars for one epoch (about the 0.32 m model's 5-epoch training time),
+# Pillar-Bin trained with its backbone in bf16
+(python -m bench.train model=seg_pillar_cpu dataset=synth_painted_gt seed=0 eval.every=null threads=1 \
+    train.progress=false results_dir=$R/segmentation
+ cp "$R/segmentation/runs/seg_pillar_cpu_synth_hdl64_10hz_painted_gt_s0__eval.every=null,train.progress=false/checkpoints/epoch_005.pt" \
+    data/seg_pillar_cpu_s0.pt
+ python -m bench.train model=sesame_pillar_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt \
+    seed=0 $COMMON
+ python -m bench.train model=pointpillars_cpu seed=2 $COMMON
+ python -m bench.train model=pointpillars_cpu "model.voxel_size=[0.16,0.16,4.0]" "model.max_voxels=[16000,40000]" \
+    train.epochs=1 seed=0 $COMMON
+ python -m bench.train model=pillarbin_cpu model.head.z_init=-1.0 "train.speed.bf16_stages=[backbone]" seed=0 $COMMON) &
+wait
+# the segmentation's share of SeSame's latency (profile/ of this folder; it ran beside queue A)
+python -m bench.profile model=sesame_pillar_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt threads=1 results_dir=$R
+python -m bench.profile model=sesame_pillar_cpu runtime=torch threads=1 results_dir=$R
+python -m bench.profile model=pointpillars_cpu runtime=torch threads=1 results_dir=$R
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15]"

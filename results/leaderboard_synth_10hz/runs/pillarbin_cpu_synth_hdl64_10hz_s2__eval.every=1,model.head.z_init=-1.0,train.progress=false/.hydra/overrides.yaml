@@ -1,0 +1,7 @@
+- model=pillarbin_cpu
+- model.head.z_init=-1.0
+- seed=2
+- eval.every=1
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz

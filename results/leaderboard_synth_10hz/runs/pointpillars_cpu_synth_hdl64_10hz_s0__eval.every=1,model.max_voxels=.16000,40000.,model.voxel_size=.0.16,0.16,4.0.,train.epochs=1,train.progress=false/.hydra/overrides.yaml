@@ -1,0 +1,9 @@
+- model=pointpillars_cpu
+- model.voxel_size=[0.16,0.16,4.0]
+- model.max_voxels=[16000,40000]
+- train.epochs=1
+- seed=0
+- eval.every=1
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz

@@ -1,0 +1,6 @@
+- model=pointpillars_cpu
+- seed=2
+- eval.every=1
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz

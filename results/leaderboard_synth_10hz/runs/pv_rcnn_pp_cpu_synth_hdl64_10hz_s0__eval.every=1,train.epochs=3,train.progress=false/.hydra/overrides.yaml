@@ -1,0 +1,7 @@
+- model=pv_rcnn_pp_cpu
+- seed=0
+- train.epochs=3
+- eval.every=1
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz
