@@ -197,6 +197,23 @@ def test_leaderboard_gains_a_column_per_runtime(tmp_path: Path) -> None:
     assert out.iloc[1].tolist()[1:] == ["-", "-", "-"]
 
 
+def test_a_row_painted_by_a_segmenter_takes_the_profile_with_the_segmenter(tmp_path: Path) -> None:
+    """SeSame on predicted semantics costs the segmentation too: its row reads the profile that ran
+    the segmentation network in front, the ground-truth-painted row the one without."""
+    import pandas as pd
+
+    from bench.deploy.leaderboard import add_runtime_columns, row_key
+
+    for name, seg, median in (("plain", None, 150.0), ("seg", {"model": "seg_pillar_cpu"}, 570.0)):
+        rec = {"model": "sesame_pillar_cpu", "created_at": "2026-01-01", "segmenter": seg,
+               "frames": {"source": "synthetic: x"}, "speed": {"precision": "fp32", "latency_ms": {"median": median}}}
+        (tmp_path / "profile" / name).mkdir(parents=True)
+        (tmp_path / "profile" / name / "profile.json").write_text(json.dumps(rec))
+    table = pd.DataFrame([{"configuration": "gt"}, {"configuration": "pred"}])
+    out = add_runtime_columns(table, [row_key("sesame_pillar_cpu", False), row_key("sesame_pillar_cpu", True)], tmp_path)
+    assert out["torch_ms"].tolist() == ["150.0 (synthetic)", "570.0 (synthetic)"]
+
+
 def test_auto_runtime_is_openvino_on_the_cpu_when_installed() -> None:
     from bench.deploy.runtimes import resolve_runtime
 

@@ -51,7 +51,7 @@ import matplotlib
 import matplotlib.pyplot as plt
 import pandas as pd
 
-from bench.deploy.leaderboard import add_runtime_columns
+from bench.deploy.leaderboard import add_runtime_columns, row_key
 from bench.io_atomic import atomic_path, atomic_write_text
 from bench.loop.config import IDENTITY_KEYS, config_group_key
 
@@ -326,6 +326,11 @@ def equal_budget_table(groups: Sequence[Group], main: dict[str, str], ap_set: st
     return pd.DataFrame(rows)
 
 
+def _segmented(run: dict[str, Any]) -> bool:
+    """True for a run whose points a segmentation network painted (``dataset.paint.segmenter``)."""
+    return bool(_dig(run, "config", "dataset", "paint", "segmenter"))
+
+
 def _rois_evaluations(run: dict[str, Any]) -> dict[int, dict[str, Any]]:
     """{K: eval.json} of a run's ``bench.eval num_rois=K`` evaluations (``<run>/eval_fp32_rois<K>/``)."""
     out = {}
@@ -492,7 +497,8 @@ def build(results_dir: Path, ap_set: str = "R40", metrics: Sequence[str] = ("3d"
                                   f"interval over val frames]", disp)
         longs.append(lng)
     disp, lng = efficiency_table(groups)
-    disp = add_runtime_columns(disp, [str(g.runs[0].get("model")) for g in groups], results_dir)
+    disp = add_runtime_columns(disp, [row_key(str(g.runs[0].get("model")), _segmented(g.runs[0])) for g in groups],
+                               results_dir)
     tables["efficiency"] = ("Efficiency at batch 1 (device as measured; FLOPs via FlopCounterMode)", disp)
     longs.append(lng)
     disp, lng = recall_table(groups, recall["stage"], recall["metric"], recall["iou"])
