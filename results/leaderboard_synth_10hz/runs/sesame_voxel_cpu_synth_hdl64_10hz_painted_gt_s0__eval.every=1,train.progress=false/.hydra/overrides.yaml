@@ -1,0 +1,7 @@
+- model=sesame_voxel_cpu
+- dataset=synth_painted_gt
+- seed=0
+- eval.every=1
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz
