@@ -44,9 +44,11 @@ def _model(name: str):
 
 
 @needs_ort
-@pytest.mark.parametrize("name", ["pointpillars_cpu", "pillarbin_cpu", "second_lite_cpu"])
+@pytest.mark.parametrize("name", ["pointpillars_cpu", "pillarbin_cpu", "second_lite_cpu", "centerpoint_cpu",
+                                  "voxelnet_cpu"])
 def test_exported_graphs_equal_torch_on_the_real_frame(name: str, tmp_path: Path) -> None:
-    if name.startswith("second") and importlib.util.find_spec("spconv") is None:
+    pillar = name.startswith(("pointpillars", "pillarbin"))
+    if not pillar and importlib.util.find_spec("spconv") is None:
         pytest.skip("spconv not installed")
     from bench.deploy.export import export_detector
     from bench.deploy.runtimes import compare_with_onnxruntime
@@ -56,7 +58,6 @@ def test_exported_graphs_equal_torch_on_the_real_frame(name: str, tmp_path: Path
     # Traced on the test-split frame, checked on the val frame: a different pillar count, so
     # the dynamic axis is exercised, not just the traced shapes.
     m = export_detector(det, other, tmp_path / "m.onnx")
-    pillar = not name.startswith("second")
     assert set(m["graphs"]) == ({"network", "encoder", "backbone", "head"} if pillar else {"network", "backbone", "head"})
     assert ("encode" in m["torch_stages"]) is (not pillar) and {"voxelize", "postprocess"} <= set(m["torch_stages"])
     assert len(det.voxelizer([frame]).coords) != len(det.voxelizer([other]).coords)
