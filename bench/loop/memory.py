@@ -4,8 +4,8 @@
 cannot be reset, so :class:`PeakMemory` samples RSS on a background thread (default every
 10 ms) between ``__enter__`` and ``__exit__`` - the main process, and separately the sum over its
 children (DataLoader workers). Listing the children scans every process of the machine (psutil
-reads each ``/proc/<pid>/stat``: 4.6 ms with 75 processes, measured here), which at every 10 ms
-sample took a third of a core and the GIL from the training it measured; so the list is
+reads each ``/proc/<pid>/stat``: 1.6 ms with 71 processes on the quiet development machine), which
+at every 10 ms sample made each training step 1.3x longer (results/benchmarks/memory_sampler/); so the list is
 refreshed every ``children_every_s`` (1 s) and only the listed children's RSS is read per sample
 (0.02 ms each). CUDA peaks come from ``torch.cuda.max_memory_allocated`` /
 ``max_memory_reserved`` after a reset at ``__enter__``.

@@ -18,6 +18,7 @@ import time
 from contextlib import nullcontext
 from pathlib import Path
 
+import psutil
 import torch
 
 from bench.data.kitti import read_points
@@ -54,15 +55,22 @@ def main(rounds: int = 8, steps: int = 4) -> None:
             with nullcontext() if every is None else PeakMemory(children_every_s=every):
                 per_round[name].append(statistics.median(step() for _ in range(steps)))
     ratios = {n: [a / b for a, b in zip(per_round[n], per_round["off"])] for n in names}
+    proc = psutil.Process()
+    t0 = time.perf_counter()
+    for _ in range(100):
+        proc.children(recursive=True)
+    children_ms = (time.perf_counter() - t0) * 10          # per call, over 100 calls
     out = {"command": "python results/benchmarks/memory_sampler/run.py " + " ".join(sys.argv[1:]),
            "machine": platform.processor() or platform.machine(), "cpu": _cpu(), "threads": 2,
            "rounds": rounds, "steps": steps,
+           "children_listing_ms": round(children_ms, 2), "processes_on_machine": len(psutil.pids()),
            "median_step_ms": {n: round(1e3 * statistics.median(v), 1) for n, v in per_round.items()},
            "ratio_to_off_median": {n: round(statistics.median(v), 3) for n, v in ratios.items()},
            "ratio_to_off_range": {n: [round(min(v), 3), round(max(v), 3)] for n, v in ratios.items()},
            "per_round_ms": {n: [round(1e3 * x, 1) for x in v] for n, v in per_round.items()}}
     atomic_write_json(Path(__file__).with_name("results.json"), out)
-    print(json.dumps({k: out[k] for k in ("median_step_ms", "ratio_to_off_median", "ratio_to_off_range")}, indent=1))
+    print(json.dumps({k: out[k] for k in ("median_step_ms", "ratio_to_off_median", "ratio_to_off_range",
+                                          "children_listing_ms", "processes_on_machine")}, indent=1))
 
 
 def _cpu() -> str:
