@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bench.data.types import KittiObjects
-from bench.eval.box_errors import box_errors, format_table, main
+from bench.eval.box_errors import box_errors, format_response, format_table, main
 
 
 def _objs(rows, names=None, score=None) -> KittiObjects:
@@ -57,3 +57,22 @@ def test_command_line_reads_label_folders(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "+0.10" in out or "-0.10" in out
     assert (tmp_path / "e.json").exists()
+
+
+def test_response_tells_a_learned_size_from_a_constant():
+    # Five cars of heights 1.3 .. 1.7 m at 10 .. 30 m: the detections copy the height (slope 1)
+    # but give every car the same length (slope 0) and half of each width difference (slope 0.5).
+    h = np.array([1.3, 1.4, 1.5, 1.6, 1.7])
+    w = np.array([1.5, 1.7, 1.6, 1.8, 1.4])
+    l = np.array([3.5, 4.2, 3.9, 4.4, 3.7])
+    z = 10.0 + 5.0 * np.arange(5)
+    gt = [_objs(np.stack([np.zeros(5), np.full(5, 1.7), z, h, w, l, np.zeros(5)], 1))]
+    pred = [_objs(np.stack([np.zeros(5), np.full(5, 1.7), z, h, 1.6 + 0.5 * (w - 1.6), np.full(5, 3.9),
+                            np.zeros(5)], 1), score=[0.9] * 5)]
+    r = box_errors(gt, pred, "Car")["bands"][0]["response"]
+    assert r["h"]["slope"] == pytest.approx(1.0) and r["h"]["corr"] == pytest.approx(1.0)
+    assert r["w"]["slope"] == pytest.approx(0.5) and r["w"]["corr"] == pytest.approx(1.0)
+    assert r["l"]["slope"] == pytest.approx(0.0, abs=1e-9) and r["l"]["corr"] is None
+    # z (the box centre, LiDAR frame) follows the height through the bottom kept on the road
+    assert r["z"]["slope"] == pytest.approx(1.0)
+    assert "1.00 / 1.00" in format_response(box_errors(gt, pred, "Car"))

@@ -82,6 +82,10 @@ def test_head_uses_the_batched_assignment_with_the_same_loss():
 
 def test_options_from_config_reject_bad_keys():
     assert T.SpeedOptions.from_config(None) == T.SpeedOptions()
+    # a config without train.speed gets what configs/train/cpu.yaml sets: everything off
+    assert T.SpeedOptions() == T.SpeedOptions.from_config({"bf16_stages": [], "channels_last": False,
+                                                           "batch_targets": False})
+    assert T.SpeedOptions.from_config({"batch_targets": True}).label == "batch_targets"
     o = T.SpeedOptions.from_config({"bf16_stages": ["backbone"], "channels_last": True})
     assert o.label == "bf16[backbone],channels_last"
     with pytest.raises(ValueError, match=r"train.speed.bf16_stages.*unknown stage\(s\) \['neck'\]"):
@@ -153,8 +157,87 @@ def test_profile_train_mode_runs_end_to_end(tmp_path):
     rec = profile(["mode=train", "model=pointpillars_cpu", "dataset=synth_tiny",
                               f"data_dir={tmp_path / 'data'}", "train_bench.batch_size=1",
                               "train_bench.batches=1", "train_bench.rounds=1", "train_bench.steps=1",
-                              "train_bench.variants={before: {batch_targets: false}, default: {channels_last: true}}"],
+                              "train_bench.variants={default: {}, batch_targets: {batch_targets: true}}"],
                   out_dir=tmp_path / "out")
     assert (tmp_path / "out" / "train_speed.json").exists()
-    assert {"before", "default"} <= set(rec["variants"]) and rec["model"] == "pointpillars_cpu"
+    assert {"default", "batch_targets"} <= set(rec["variants"]) and rec["model"] == "pointpillars_cpu"
     assert all(v["samples_per_s"] > 0 for v in rec["variants"].values())
+
+
+def test_bf16_auto_is_parsed_and_must_be_resolved_before_use(tiny_detector):
+    import copy
+
+    o = T.SpeedOptions.from_config({"bf16_stages": "auto", "channels_last": True})
+    assert o.auto_bf16 and o.bf16_stages == () and o.channels_last and o.label == "bf16[auto],channels_last"
+    with pytest.raises(ValueError, match="bf16_stages='fast': a list of stages"):
+        T.SpeedOptions.from_config({"bf16_stages": "fast"})
+    with pytest.raises(ValueError, match="resolve_auto"):
+        T.apply(copy.deepcopy(tiny_detector), o, "cpu")
+
+
+def _one_batch(seed: int = 3):
+    from bench.data.types import Batch
+
+    gen = torch.Generator().manual_seed(seed)
+    return [Batch(points=[_cloud(gen)], boxes=[random_boxes(2, gen)[0]], labels=[torch.tensor([0, 1])],
+                  frame_ids=["0"])]
+
+
+@pytest.mark.parametrize("speedup,chosen", [(1.25, True), (1.05, False), (0.2, False)])
+def test_bf16_auto_takes_bf16_only_when_measured_faster(tiny_detector, monkeypatch, speedup, chosen):
+    seen = {}
+
+    def fake_benchmark(model, batches, variants, **kw):
+        seen.update(variants=variants, rounds=kw["rounds"])
+        return {"variants": {"fp32": {"step_s_median": 1.0, "speedup_vs_baseline": {"median": 1.0, "per_round": [1.0]}},
+                             "bf16": {"step_s_median": 1 / speedup,
+                                      "speedup_vs_baseline": {"median": speedup, "per_round": [speedup]}}}}
+
+    monkeypatch.setattr(T, "benchmark", fake_benchmark)
+    auto = T.SpeedOptions(batch_targets=True, auto_bf16=True)
+    got, rec = T.resolve_auto(tiny_detector, _one_batch, auto, "cpu")
+    assert seen["variants"] == {"fp32": T.SpeedOptions(batch_targets=True),
+                                "bf16": T.SpeedOptions(("backbone",), batch_targets=True)}
+    assert rec["measured"] and rec["chose_bf16"] is chosen and rec["speedup_median"] == speedup
+    assert got == (T.SpeedOptions(("backbone",), batch_targets=True) if chosen else T.SpeedOptions(batch_targets=True))
+    assert not got.auto_bf16
+
+
+def test_bf16_auto_measures_on_copies_and_skips_where_bf16_cannot_apply(tiny_detector):
+    before = {k: v.clone() for k, v in tiny_detector.state_dict().items()}
+    got, rec = T.resolve_auto(tiny_detector, _one_batch, T.SpeedOptions(auto_bf16=True), "cpu", rounds=1, steps=1)
+    assert rec["measured"] and set(rec["step_s_median"]) == {"fp32", "bf16"} and len(rec["speedup_per_round"]) == 1
+    assert got.bf16_stages == (("backbone",) if rec["chose_bf16"] else ())
+    assert all(torch.equal(v, tiny_detector.state_dict()[k]) for k, v in before.items())   # the model is untouched
+
+    def no_batches():
+        raise AssertionError("nothing to measure on CUDA: no batch may be read")
+
+    got, rec = T.resolve_auto(tiny_detector, no_batches, T.SpeedOptions(auto_bf16=True), "cuda")
+    assert got == T.SpeedOptions() and rec["measured"] is False and "CUDA" in rec["reason"]
+
+
+def test_a_resumed_auto_run_keeps_the_precision_it_started_with(tiny_detector):
+    from bench.distributed import DistContext
+    from bench.loop.run import _speed_options
+
+    auto = T.SpeedOptions(auto_bf16=True)
+    state = {"meta": {"speed": {"bf16_stages": ["backbone"], "channels_last": False, "batch_targets": False}}}
+
+    def no_batches(*a, **k):
+        raise AssertionError("a resumed run does not measure again")
+
+    got, rec = _speed_options(auto, state, tiny_detector, no_batches, 1, 0, "cpu", DistContext(device="cpu"))
+    assert got == T.SpeedOptions(("backbone",)) and rec["chose_bf16"] and "checkpoint" in rec["reason"]
+    plain, rec = _speed_options(T.SpeedOptions(), None, tiny_detector, None, 1, 0, "cpu", DistContext(device="cpu"))
+    assert plain == T.SpeedOptions() and rec is None
+
+
+def test_schema_takes_a_stage_list_or_auto_for_bf16_stages():
+    from bench.loop.config import check_overrides
+    from tests.test_train_parts import CONFIGS
+
+    assert check_overrides(CONFIGS, "train", ["train.speed.bf16_stages=auto"]) is None
+    assert check_overrides(CONFIGS, "train", ["train.speed.bf16_stages=[backbone]"]) is None
+    msg = check_overrides(CONFIGS, "train", ["train.speed.bf16_stages=fast"])
+    assert "train.speed.bf16_stages=fast: expected a list or one of ['auto']" in msg

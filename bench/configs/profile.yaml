@@ -31,11 +31,11 @@ train_bench:
   rounds: 6               # each round runs every variant `steps` steps; order alternates per round
   steps: 2
   variants:               # name: train.speed options; the first is the baseline
-    before: {batch_targets: false}
-    targets: {}
+    default: {}                             # the loop's default train.speed (train/cpu.yaml): all off
+    batch_targets: {batch_targets: true}    # the anchor targets of a batch in one dense pass
+    channels_last: {channels_last: true}
     bf16: {bf16_stages: [backbone]}
-    default: {channels_last: true}          # the loop's default train.speed (train/cpu.yaml)
-    fast: {bf16_stages: [backbone], channels_last: true}
+    bf16_channels_last: {bf16_stages: [backbone], channels_last: true}
 results_dir: results
 run_name: profile_${model.name}_${device_kind:${device}}_${precision}${run_suffix:${hydra:job.override_dirname}}
 

@@ -14,7 +14,12 @@ by pi counts as the same footprint), and how many matched pairs pass 3D IoU 0.7:
   the vertical extent alone decides).
 
 The gap between ``pass_3d`` and each of the other two says how much of the 3D shortfall the
-vertical extent and the footprint cause. ``python -m bench.eval.box_errors GT_DIR PRED_DIR``
+vertical extent and the footprint cause. ``response`` says, for z and the three sizes, whether the
+detector follows the ground truth at all or predicts about one value for every object: the slope
+of the least-squares line of detection on ground truth (1: a ground-truth difference of 10 cm
+moves the detection 10 cm; 0: a constant) and the correlation of the two. Errors narrow in
+percentile terms only as far as the slope rises, so a size with a slope near 0 after long
+training has not been learned from the points. ``python -m bench.eval.box_errors GT_DIR PRED_DIR``
 prints the table; :func:`box_errors` returns it as a dict (the loop stores it in metrics.json).
 """
 from __future__ import annotations
@@ -30,6 +35,7 @@ from bench.eval.label_files import load_dirs
 from bench.io_atomic import atomic_write_json
 
 COMPONENTS = ("x", "y", "z", "l", "w", "h", "yaw")
+RESPONSE = ("z", "l", "w", "h")
 BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, float("inf")))
 PERCENTILES = (10, 50, 90)
 
@@ -56,6 +62,20 @@ def matched_pairs(gt: Sequence[KittiObjects], pred: Sequence[KittiObjects], cls:
 
 def _wrap_half_pi(a: np.ndarray) -> np.ndarray:
     return a - np.pi * np.floor(a / np.pi + 0.5)
+
+
+def response(det: np.ndarray, gt: np.ndarray) -> dict[str, dict[str, float | None]]:
+    """Slope of detection on ground truth and their correlation, for each of :data:`RESPONSE`
+    ((M, 7) matched rows each; None where the ground truth does not vary)."""
+    out: dict[str, dict[str, float | None]] = {}
+    for c in RESPONSE:
+        k = COMPONENTS.index(c)
+        g, d = gt[:, k] - gt[:, k].mean(), det[:, k] - det[:, k].mean()
+        var_g, var_d = float((g * g).sum()), float((d * d).sum())
+        cov = float((g * d).sum())
+        out[c] = {"slope": cov / var_g if var_g > 0 else None,
+                  "corr": cov / np.sqrt(var_g * var_d) if var_g > 0 and var_d > 0 else None}
+    return out
 
 
 def box_errors(gt: Sequence[KittiObjects], pred: Sequence[KittiObjects], cls: str = "Car",
@@ -86,6 +106,7 @@ def box_errors(gt: Sequence[KittiObjects], pred: Sequence[KittiObjects], cls: st
             band["pass_3d"] = float((iou3d[m] >= iou).mean())
             band["pass_3d_if_vertical_exact"] = float((iou_v[m] >= iou).mean())
             band["pass_3d_if_footprint_exact"] = float((iou_f[m] >= iou).mean())
+            band["response"] = response(dbox[m], gbox[m])
         out["bands"].append(band)
     return out
 
@@ -107,6 +128,20 @@ def format_table(rec: dict) -> str:
     return "\n".join(rows)
 
 
+def format_response(rec: dict) -> str:
+    """Markdown: one row per distance band, slope / correlation of detection on ground truth."""
+    head = ["range (m)", "matched"] + [f"{c} slope / corr" for c in RESPONSE]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    fmt = lambda v: "–" if v is None else f"{v:.2f}"  # noqa: E731
+    for b in rec["bands"]:
+        lo, hi = b["range_m"]
+        cells = [f"{lo:g}–{'' if hi is None else f'{hi:g}'}", str(b["matched"])]
+        r = b.get("response")
+        cells += [f"{fmt(r[c]['slope'])} / {fmt(r[c]['corr'])}" if r else "–" for c in RESPONSE]
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m bench.eval.box_errors", description=__doc__.split("\n")[0])
     p.add_argument("gt_dir", help="KITTI label_2 folder")
@@ -119,6 +154,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     _, gts, preds = load_dirs(a.gt_dir, a.pred_dir, a.split)
     rec = box_errors(gts, preds, a.cls, a.min_bev_iou)
     print(format_table(rec))
+    print()
+    print(format_response(rec))
     if a.json:
         atomic_write_json(a.json, rec)
 

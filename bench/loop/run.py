@@ -85,6 +85,34 @@ def per_rank_batch(batch_size: int, ctx: D.DistContext) -> int:
     return batch_size // ctx.world_size
 
 
+def _speed_options(options: train_speed.SpeedOptions, state: dict[str, Any] | None, model: torch.nn.Module,
+                   train_ds: Any, batch_size: int, seed: int, device: str,
+                   ctx: D.DistContext) -> tuple[train_speed.SpeedOptions, dict[str, Any] | None]:
+    """``train.speed`` with ``bf16_stages=auto`` decided: by the checkpoint a resumed run was
+    started with (so it keeps its precision), else measured now (every rank; bf16 only if every
+    rank finds it faster). Returns the options and the record of the decision (None: not auto)."""
+    if not options.auto_bf16:
+        return options, None
+    base = train_speed.SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
+    recorded = ((state or {}).get("meta") or {}).get("speed")
+    if recorded is not None:
+        stages = tuple(recorded.get("bf16_stages") or ())
+        return (train_speed.SpeedOptions(stages, options.channels_last, options.batch_targets),
+                {"measured": False, "chose_bf16": bool(stages), "reason": "kept from the checkpoint resumed"})
+    # The batches come from the per-sample generators of epoch 0; the loop reseeds every epoch,
+    # so measuring leaves the run as it would have been.
+    resolved, record = train_speed.resolve_auto(
+        model, lambda: train_speed.time_data(train_ds, batch_size, 2, seed)["batches"], options, device)
+    if ctx.distributed:
+        everywhere = not D.broadcast_flag(not record["chose_bf16"], ctx)
+        resolved = resolved if everywhere == record["chose_bf16"] else base
+        record = {**record, "chose_bf16": everywhere, "all_ranks_agreed": everywhere == record["chose_bf16"]}
+    log.info("train.speed.bf16_stages=auto: %s", f"backbone in bf16 ({record['speedup_median']:.2f}x faster)"
+             if record["chose_bf16"] else "float32" + (f" (bf16 {record['speedup_median']:.2f}x)"
+                                                       if record.get("measured") else f": {record['reason']}"))
+    return resolved, record
+
+
 def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckpt_dir: Path,
         config_key: str, stop: StopRequest, ctx: D.DistContext | None = None,
         score: Callable[[], dict[str, Any] | None] | None = None, curve: LearningCurve | None = None,
@@ -112,7 +140,11 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
     lc = curve if curve is not None else LearningCurve(CurveSettings.from_config(cfg))
     cap = lc.settings.max_epochs
     local_batch = per_rank_batch(int(t.batch_size), ctx)
-    speed = train_speed.apply(model, train_speed.SpeedOptions.from_config(t.get("speed")), device)
+    latest = ckpt.latest(ckpt_dir) if cfg.resume else None
+    state = ckpt.load(latest) if latest is not None else None
+    speed, bf16_auto = _speed_options(train_speed.SpeedOptions.from_config(t.get("speed")), state, model, train_ds,
+                                      local_batch, int(cfg.seed), device, ctx)
+    speed = train_speed.apply(model, speed, device)
     loss_fn = D.wrap_ddp(model, ctx)
     per_epoch = engine.batches_per_epoch(len(train_ds), t.batch_size, t.drop_last, t.max_batches_per_epoch)
     if per_epoch < 1:
@@ -127,9 +159,7 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
     scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
 
     pos, history, resume_rng, resume_sums, resumed_from = ckpt.Position(), [], None, None, None
-    latest = ckpt.latest(ckpt_dir) if cfg.resume else None
-    if latest is not None:
-        state = ckpt.load(latest)
+    if state is not None:
         if state["meta"]["config_key"] != config_key or state["meta"]["seed"] != cfg.seed:
             raise RuntimeError(f"{latest} was written by another configuration (key {state['meta']['config_key']}, "
                                f"seed {state['meta']['seed']}; this run: {config_key}, seed {cfg.seed}); resume "
@@ -159,7 +189,7 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
                 "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict() if scaler else None,
                 "rng": rngs[0], "rng_ranks": rngs if ctx.distributed else None, "loss_history": list(history),
                 "epoch_sums": epoch_sums, "world_size": ctx.world_size, "curve": lc.state(),
-                "meta": {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key}}
+                "meta": state_dict_meta}
 
     def save(state: dict[str, Any], position: ckpt.Position) -> Path:
         """Rank 0 writes; the others only learn the path (they hold the same weights)."""
@@ -189,7 +219,8 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
             reached = lc.settings.until_plateau and verdict.reached is True
         return D.broadcast_flag(reached, ctx)
 
-    state_dict_meta = {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key}
+    state_dict_meta = {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key,
+                       "speed": speed.as_dict()}
     t_start, step = time.perf_counter(), pos.step
     at_plateau = False
     if score is not None and pos.batch == 0 and pos.epoch > 0:
@@ -249,7 +280,8 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
             "sync_bn": bool(ctx.distributed and cfg.dist.sync_bn),
             "loss_history": history, "final_loss": history[-1] if history else None,
             "time_s": time.perf_counter() - t_start, "resumed_from": resumed_from,
-            "skipped_frames": skipped, "speed": speed.as_dict(), **thru.as_dict()}
+            "skipped_frames": skipped,
+            "speed": {**speed.as_dict(), **({"bf16_auto": bf16_auto} if bf16_auto else {})}, **thru.as_dict()}
 
 
 def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = (),

@@ -10,6 +10,8 @@ Rules (Hydra has already parsed ``abc`` as a string, ``3`` as an int, ``true`` a
 * int keys take ints (not bools); float keys take ints and floats; bool keys take bools;
 * string keys take any scalar (a name may be all digits);
 * list keys take lists, mapping keys take mappings or ``null`` (a block switched off);
+* the keys of :data:`LIST_OR_WORD` take a list or one of their words, whichever their default is
+  (``train.speed.bf16_stages=[backbone]`` or ``=auto``);
 * ``null`` is refused for int and bool keys (no code path reads a missing count or switch) and
   accepted elsewhere; a key whose default is ``null`` or an unresolvable interpolation is
   untyped and takes anything.
@@ -19,6 +21,8 @@ from __future__ import annotations
 from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
+
+LIST_OR_WORD: dict[str, tuple[str, ...]] = {"train.speed.bf16_stages": ("auto",)}
 
 _TYPE_NAMES = {bool: "a bool (true/false)", int: "an int", float: "a number", str: "a string",
                list: "a list", dict: "a mapping"}
@@ -78,6 +82,10 @@ def type_problem(cfg: DictConfig, key: str, value: Any) -> str | None:
     if isinstance(value, str) and "${" in value:
         return None  # an interpolation: its type is known only once resolved
     default = OmegaConf.select(cfg, key, throw_on_resolution_failure=False)
+    if key in LIST_OR_WORD:
+        if isinstance(value, (list, tuple, ListConfig)) or value in LIST_OR_WORD[key]:
+            return None
+        return f"{key}={value}: expected a list or one of {list(LIST_OR_WORD[key])}, got {_shown(value)}"
     kind = _kind(default)
     if kind is None or _accepts(kind, value):
         return None

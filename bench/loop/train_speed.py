@@ -5,10 +5,15 @@ Options (``train.speed`` in the train config; docs/training_speed.md):
 * ``bf16_stages``: detector stages (encoder, backbone, head) whose forward runs under
   ``torch.autocast("cpu", torch.bfloat16)`` in training (AMX on recent Xeons); autograd runs
   their backward in the same precision. Weights, optimizer state and losses stay float32.
+  ``auto``: the backbone in bf16 if a short interleaved measurement at the start of the run
+  (:func:`resolve_auto`, a few seconds) finds its training step at least
+  :data:`AUTO_MIN_SPEEDUP` times faster than float32 on this machine, else nothing in bf16. It
+  pays on some CPUs and costs 5-6x on others (results/benchmarks/train_speed.md), so a config
+  that must run well everywhere asks the machine. The choice and its measurement go into
+  metrics.json (``train.speed.bf16_auto``) and the checkpoints; a resumed run keeps it.
 * ``channels_last``: the BEV map and the 2D convolutions' weights in channels-last memory
   format, the layout oneDNN's CPU convolutions run fastest.
-* ``batch_targets`` (any device; false in ``configs/train/cpu.yaml``, which every preset
-  inherits): true assigns the anchor targets of a whole batch in one dense pass
+* ``batch_targets`` (any device; false by default and in ``configs/train/cpu.yaml``): true assigns the anchor targets of a whole batch in one dense pass
   (:func:`models.heads.anchor_targets.assign_targets_batch`); false frame by frame over each
   box's grid window (:func:`models.heads.anchor_targets.assign_targets_local`, faster). The
   same targets either way.
@@ -29,7 +34,7 @@ import statistics
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -42,6 +47,8 @@ from bench.loop.engine import build_optimizer
 from models.build import build_detector
 
 STAGES = ("encoder", "backbone", "head")
+AUTO_BF16_STAGES = ("backbone",)   # what bf16_stages=auto may turn on (the measured-safe stage)
+AUTO_MIN_SPEEDUP = 1.10            # bf16 is taken only when its step is at least this much faster
 
 
 @dataclass(frozen=True)
@@ -50,7 +57,8 @@ class SpeedOptions:
 
     bf16_stages: tuple[str, ...] = ()
     channels_last: bool = False
-    batch_targets: bool = True
+    batch_targets: bool = False
+    auto_bf16: bool = False        # bf16_stages=auto, not yet resolved (resolve_auto)
 
     @classmethod
     def from_config(cls, node: Mapping[str, Any] | None, where: str = "train.speed") -> "SpeedOptions":
@@ -61,12 +69,17 @@ class SpeedOptions:
         unknown = sorted(set(d) - {"bf16_stages", "channels_last", "batch_targets"})
         if unknown:
             raise ValueError(f"{where}: unknown key(s) {unknown}; valid: bf16_stages, channels_last, batch_targets")
+        if d.get("bf16_stages") == "auto":
+            return cls(channels_last=bool(d.get("channels_last", False)),
+                       batch_targets=bool(d.get("batch_targets", False)), auto_bf16=True)
+        if isinstance(d.get("bf16_stages"), str):
+            raise ValueError(f"{where}.bf16_stages={d['bf16_stages']!r}: a list of stages from {list(STAGES)} or 'auto'")
         stages = tuple(d.get("bf16_stages") or ())
         bad = sorted(set(stages) - set(STAGES))
         if bad:
             raise ValueError(f"{where}.bf16_stages={list(stages)}: unknown stage(s) {bad}; choose from {list(STAGES)}")
         return cls(bf16_stages=stages, channels_last=bool(d.get("channels_last", False)),
-                   batch_targets=bool(d.get("batch_targets", True)))
+                   batch_targets=bool(d.get("batch_targets", False)))
 
     def as_dict(self) -> dict[str, Any]:
         return {"bf16_stages": list(self.bf16_stages), "channels_last": self.channels_last,
@@ -75,15 +88,18 @@ class SpeedOptions:
     @property
     def label(self) -> str:
         parts = [f"bf16[{'+'.join(self.bf16_stages)}]"] if self.bf16_stages else []
+        parts += ["bf16[auto]"] if self.auto_bf16 else []
         parts += ["channels_last"] if self.channels_last else []
-        parts += [] if self.batch_targets else ["per_frame_targets"]
+        parts += ["batch_targets"] if self.batch_targets else []
         return ",".join(parts) or "fp32"
 
 
 def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
     """Set ``options`` on a :class:`models.detector.Detector` (in place) and return what is in
     effect: on a non-CPU device, or a model without the detector's stages, bf16 and channels-last
-    are off."""
+    are off. ``bf16_stages=auto`` must be resolved first (:func:`resolve_auto`)."""
+    if options.auto_bf16:
+        raise ValueError("train.speed.bf16_stages=auto is decided by a measurement first (resolve_auto)")
     head = getattr(model, "head", None)
     if hasattr(head, "batch_targets"):
         head.batch_targets = bool(options.batch_targets)
@@ -101,6 +117,34 @@ def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
             if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
                 m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
     return options
+
+
+def resolve_auto(model: nn.Module, batches: Callable[[], Sequence[Any]], options: SpeedOptions, device: str,
+                 rounds: int = 4, steps: int = 2) -> tuple[SpeedOptions, dict[str, Any]]:
+    """``bf16_stages=auto`` decided on this machine: :data:`AUTO_BF16_STAGES` in bf16 when the
+    interleaved timing (:func:`benchmark`: ``rounds`` rounds of ``steps`` steps, on copies of
+    ``model``, over the batches that ``batches()`` returns) gives a median speed-up of at least
+    :data:`AUTO_MIN_SPEEDUP`; ``batches`` is called only when there is something to measure.
+
+    ``model`` is left as it was (its copies train). Returns the resolved options and what was
+    measured (metrics.json ``train.speed.bf16_auto``).
+    """
+    base = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
+    record: dict[str, Any] = {"candidate": list(AUTO_BF16_STAGES), "min_speedup": AUTO_MIN_SPEEDUP}
+    if not device.startswith("cpu") or not hasattr(model, "train_bf16_stages") or \
+            any(p.is_floating_point() and p.dtype != torch.float32 for p in model.parameters()):
+        return base, {**record, "measured": False, "chose_bf16": False,
+                      "reason": "bf16 training autocast applies to a float32 detector on the CPU only "
+                                "(CUDA: train.amp)"}
+    data = list(batches())
+    fast = SpeedOptions(AUTO_BF16_STAGES, options.channels_last, options.batch_targets)
+    res = benchmark(model, data, {"fp32": base, "bf16": fast}, rounds=rounds, steps=steps,
+                    batch_size=len(data[0]))
+    sp = res["variants"]["bf16"]["speedup_vs_baseline"]
+    chosen = sp["median"] >= AUTO_MIN_SPEEDUP
+    return (fast if chosen else base), {**record, "measured": True, "chose_bf16": chosen,
+                                        "speedup_median": sp["median"], "speedup_per_round": sp["per_round"],
+                                        "step_s_median": {k: v["step_s_median"] for k, v in res["variants"].items()}}
 
 
 @dataclass

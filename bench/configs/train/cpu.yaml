@@ -1,15 +1,21 @@
 # @package _global_
 # The default schedule, sized for a 2-core CPU: model=pointpillars_cpu on the default synthetic
-# set (600 train frames) takes 5 x 150 = 750 steps of batch 4. Measured on the (shared, noisy)
-# development machine: ~1.3 CPU-s per step single-threaded, so ~10 min of training on 2 quiet
-# cores, which with generation and evaluation aims at the 15-minute main job.
+# set (600 train frames) takes 8 x 150 = 1,200 steps of batch 4. On the 2-core development
+# machine (AMD EPYC, 2026-12-21) a step took 0.59 s at 2 threads, so the main job
+# (`python -m bench.train`: generation, training, evaluation) takes about 12.5 minutes of the
+# 15 it is meant to fit in. 8 epochs rather than 5 (the default until 2026-12-21; the committed
+# leaderboard rows of that date pass train.epochs=5 on rerun): Car 3D / BEV AP_R40 moderate
+# 28.7 / 72.2 against 21.2 / 67.6 (results/main_job/schedule/). 10 epochs (79.7 BEV) would need
+# 15.5 minutes in float32; with train.speed.bf16_stages=auto (or [backbone]) about 13 on this
+# machine, which is why bf16 is not the default: it is 5-6x slower on other CPUs, and auto would
+# make a run's precision depend on the machine's load.
 # AdamW + one-cycle as OpenPCDet's adam_onecycle (lr 0.003, wd 0.01, moms 0.95/0.85,
 # pct_start 0.4, div_factor 10), gradient norm clipped at 10. Weight decay on every parameter,
 # BatchNorm and biases included, as its OptimWrapper(true_wd=True, bn_wd=True) does
 # (tools/train_utils/optimization/__init__.py); weight_decay_all=false spares 1-D parameters.
 train:
   name: cpu
-  epochs: 5
+  epochs: 8
   batch_size: 4
   num_workers: 1                # one loader process: the two cores go to the network
   drop_last: true
@@ -27,9 +33,10 @@ train:
   amp_dtype: float16            # float16 (with a GradScaler) | bfloat16
   keep_checkpoints: 2
   # CPU training speed (bench.loop.train_speed, docs/training_speed.md): bf16 autocast for these
-  # stages, channels-last 2D convolutions, the anchor targets of a batch in one dense pass. All
-  # off by default (results/benchmarks/train_speed.md): batched targets and channels-last were
-  # never faster; bf16_stages=[backbone] made the step 1.28-1.33x faster on an AMD EPYC with
+  # stages (or `auto`: the backbone in bf16 when a few timed steps at the start find it >= 1.1x
+  # faster here), channels-last 2D convolutions, the anchor targets of a batch in one dense pass.
+  # All off by default (results/benchmarks/train_speed.md): batched targets and channels-last were
+  # never faster; bf16_stages=[backbone] made the step 1.2-1.3x faster on an AMD EPYC with
   # AVX512-BF16 but 5-6x slower on a Xeon with AMX, so it is a per-machine choice.
   speed:
     bf16_stages: []

@@ -1,0 +1,5 @@
+- train.epochs=10
+- seed=0
+- threads=1
+- train.progress=false
+- results_dir=results/main_job/schedule
