@@ -5,10 +5,6 @@
 # every epoch (the learning curve). Run names get the overrides as a suffix.
 set -e
 R=results/leaderboard_synth_10hz
-# The default recipe (configs/train/cpu.yaml) had 5 epochs when these runs were made; it has 8
-# since the evening of 2026-12-21. To rerun them as they were made (same configs, folder names
-# and leaderboard groups), set `epochs: 5` in configs/train/cpu.yaml first, or run this script at
-# commit 4554a1b.
 COMMON="eval.every=1 threads=1 train.progress=false results_dir=$R"
 # queue A
 python -m bench.train -m model=pointpillars_cpu,pillarbin_cpu,centerpoint_cpu seed=0 $COMMON &
@@ -67,10 +63,14 @@ python -m bench.train model=pillarbin_cpu seed=0 $LONG &
 python -m bench.train model=pointpillars_cpu "train.speed.bf16_stages=[backbone]" seed=0 $COMMON &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
-# 2026-12-21 evening: the 20-epoch recipe above for SECOND-lite (the best 3D row at 5 epochs) and
-# a second PointPillars seed, side by side, one thread each (started 17:06 UTC, before the
-# default became 8 epochs: their configs hold train.epochs=5, which max_epochs overrides).
-python -m bench.train model=second_lite_cpu seed=0 $LONG &
+# 2026-12-21 evening: a second PointPillars seed of the 20-epoch recipe above and SECOND-lite (the
+# best 3D row at 5 epochs) for 10 epochs, side by side, one thread each. (The SECOND-lite run was
+# started while the default was briefly 8 epochs, so its config holds train.epochs=8, which
+# train.max_epochs overrides; a rerun today gives epochs=5 there and another config key.)
+# (SECOND-lite's 20-epoch run took 7.5 min an epoch beside the other and a test suite: it was
+# stopped after 2 epochs, resumable with resume=true, and replaced by a 10-epoch run, 17:31 UTC.)
 python -m bench.train model=pointpillars_cpu seed=1 $LONG &
+python -m bench.train model=second_lite_cpu seed=0 eval.every=2 train.until_plateau=true train.max_epochs=10 \
+    threads=1 train.progress=false results_dir=$R &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
