@@ -1,21 +1,19 @@
 # @package _global_
 # The default schedule, sized for a 2-core CPU: model=pointpillars_cpu on the default synthetic
-# set (600 train frames) takes 8 x 150 = 1,200 steps of batch 4. On the 2-core development
-# machine (AMD EPYC, 2026-12-21) a step took 0.59 s at 2 threads, so the main job
-# (`python -m bench.train`: generation, training, evaluation) takes about 12.5 minutes of the
-# 15 it is meant to fit in. 8 epochs rather than 5 (the default until 2026-12-21; the committed
-# leaderboard rows of that date pass train.epochs=5 on rerun): Car 3D / BEV AP_R40 moderate
-# 28.7 / 72.2 against 21.2 / 67.6 (results/main_job/schedule/). 10 epochs (79.7 BEV) would need
-# 15.5 minutes in float32; with train.speed.bf16_stages=auto (or [backbone]) about 13 on this
-# machine, which is why bf16 is not the default: it is 5-6x slower on other CPUs, and auto would
-# make a run's precision depend on the machine's load.
+# set (600 train frames) takes 5 x 150 = 750 steps of batch 4; the main job
+# (`python -m bench.train`: generation, training, evaluation) took 8 min 07 s on a fresh clone
+# (results/main_job/quickstart_29b5d79.txt, 0.59 s a step at 2 threads). 8 epochs (28.9 / 73.0
+# Car 3D / BEV AP_R40 moderate against 20.9 / 67.2) took 15 min 58 s on an evening when the same
+# machine stepped at 0.76 s (results/main_job/quickstart_8ep_7cff52b.txt): over the 15 minutes
+# the main job must fit in, so the default stays 5 (results/main_job/schedule/README.md).
+# Longer: train.epochs=N, and on a CPU where bf16 pays train.speed.bf16_stages=auto.
 # AdamW + one-cycle as OpenPCDet's adam_onecycle (lr 0.003, wd 0.01, moms 0.95/0.85,
 # pct_start 0.4, div_factor 10), gradient norm clipped at 10. Weight decay on every parameter,
 # BatchNorm and biases included, as its OptimWrapper(true_wd=True, bn_wd=True) does
 # (tools/train_utils/optimization/__init__.py); weight_decay_all=false spares 1-D parameters.
 train:
   name: cpu
-  epochs: 8
+  epochs: 5
   batch_size: 4
   num_workers: 1                # one loader process: the two cores go to the network
   drop_last: true
