@@ -14,10 +14,17 @@ from __future__ import annotations
 import sys
 
 import numpy as np
+import torch
 
 from bench.data.dataset import KittiDataset
 from bench.eval.box_errors import response
+from bench.geometry.boxes import points_in_boxes, rotate_z
 from bench.io_atomic import atomic_write_json
+
+
+def _per_box(values: torch.Tensor, index: torch.Tensor, m: int, reduce: str) -> torch.Tensor:
+    fill = float("-inf") if reduce == "amax" else float("inf")
+    return torch.full((m,), fill, dtype=values.dtype).scatter_reduce(0, index, values, reduce)
 
 
 def extents(ds: KittiDataset, min_points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -26,20 +33,25 @@ def extents(ds: KittiDataset, min_points: int) -> tuple[np.ndarray, np.ndarray]:
     labels, shown = [], []
     for i in range(len(ds)):
         s = ds[i]
-        pts, boxes = s.points.numpy()[:, :3].astype(np.float64), s.boxes.numpy().astype(np.float64)
-        for b in boxes[s.labels.numpy() == 0]:            # 0: Car, the dataset's first class
-            d = pts - b[:3]
-            c, sn = np.cos(b[6]), np.sin(b[6])
-            u, v = d[:, 0] * c + d[:, 1] * sn, -d[:, 0] * sn + d[:, 1] * c
-            inside = (np.abs(u) < b[3] / 2 + 0.05) & (np.abs(v) < b[4] / 2 + 0.05) & \
-                (d[:, 2] > -b[5] / 2 + 0.15) & (d[:, 2] < b[5] / 2 + 0.10)
-            if inside.sum() < min_points:
-                continue
-            row = b.copy()
-            row[3], row[4], row[5] = np.ptp(u[inside]), np.ptp(v[inside]), d[inside, 2].max() + b[5] / 2
-            labels.append(b)
-            shown.append(row)
-    return np.array(labels), np.array(shown)
+        boxes = s.boxes[s.labels == 0].double()                 # 0: Car, the dataset's first class
+        pts = s.points[:, :3].double()
+        # the box 5 cm wider each side, 10 cm higher, its lowest 15 cm left out (road returns)
+        grown = boxes.clone()
+        grown[:, 3:5] += 0.1
+        grown[:, 5] -= 0.05
+        grown[:, 2] += 0.125
+        pi, bi = points_in_boxes(pts, grown).nonzero(as_tuple=True)
+        local = rotate_z((pts[pi] - boxes[bi, :3])[:, None], -boxes[bi, 6])[:, 0]   # (P, 3) in each box's frame
+        m = len(boxes)
+        count = torch.bincount(bi, minlength=m)
+        out = boxes.clone()
+        for k, col in ((3, 0), (4, 1)):
+            out[:, k] = _per_box(local[:, col], bi, m, "amax") - _per_box(local[:, col], bi, m, "amin")
+        out[:, 5] = _per_box(local[:, 2], bi, m, "amax") + boxes[:, 5] / 2
+        keep = count >= min_points
+        labels.append(boxes[keep].numpy())
+        shown.append(out[keep].numpy())
+    return np.concatenate(labels), np.concatenate(shown)
 
 
 def main(argv: list[str]) -> None:
