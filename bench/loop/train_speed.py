@@ -94,6 +94,14 @@ class SpeedOptions:
         return ",".join(parts) or "fp32"
 
 
+def bf16_applies(model: nn.Module, device: str) -> bool:
+    """Whether training bf16 autocast can act on ``model``: a float32 detector on the CPU. (CPU
+    autocast lowers float32 ops only: a float64 model, the DDP equivalence test's, keeps its
+    precision; CUDA mixed precision is ``train.amp``.)"""
+    return device.startswith("cpu") and hasattr(model, "train_bf16_stages") and \
+        not any(p.is_floating_point() and p.dtype != torch.float32 for p in model.parameters())
+
+
 def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
     """Set ``options`` on a :class:`models.detector.Detector` (in place) and return what is in
     effect: on a non-CPU device, or a model without the detector's stages, bf16 and channels-last
@@ -105,9 +113,7 @@ def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
         head.batch_targets = bool(options.batch_targets)
     if not device.startswith("cpu") or not hasattr(model, "train_bf16_stages"):
         options = SpeedOptions(batch_targets=options.batch_targets)
-    elif any(p.is_floating_point() and p.dtype != torch.float32 for p in model.parameters()):
-        # CPU autocast lowers float32 ops only: a float64 model (the DDP equivalence test's)
-        # keeps its precision.
+    elif not bf16_applies(model, device):
         options = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
     model.train_bf16_stages = tuple(options.bf16_stages)
     model.train_channels_last = bool(options.channels_last)
@@ -131,8 +137,7 @@ def resolve_auto(model: nn.Module, batches: Callable[[], Sequence[Any]], options
     """
     base = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
     record: dict[str, Any] = {"candidate": list(AUTO_BF16_STAGES), "min_speedup": AUTO_MIN_SPEEDUP}
-    if not device.startswith("cpu") or not hasattr(model, "train_bf16_stages") or \
-            any(p.is_floating_point() and p.dtype != torch.float32 for p in model.parameters()):
+    if not bf16_applies(model, device):
         return base, {**record, "measured": False, "chose_bf16": False,
                       "reason": "bf16 training autocast applies to a float32 detector on the CPU only "
                                 "(CUDA: train.amp)"}
