@@ -104,6 +104,37 @@ def test_cube_neighbors_are_the_nearest_inside_the_cube():
     assert cube_neighbors(q, s[:0], 0.5)[0].shape == (25, 0)
 
 
+
+def test_cube_neighbors_first_keeps_the_lowest_indices():
+    """neighbor_order="first" is OpenPCDet's kernel: the first max_neighbors in storage order."""
+    q, s = _cloud(25, 6), _cloud(400, 7)
+    idx, valid = cube_neighbors(q, s, 0.5, max_neighbors=5, order="first")
+    inside = ((s[None] - q[:, None]).abs() <= 0.5).all(-1)
+    for i in range(len(q)):
+        want = torch.nonzero(inside[i]).flatten()[:5]
+        assert torch.equal(idx[i][valid[i]], want)
+    assert (valid.sum(1) == 5).any() and (inside.sum(1) > 5).any()     # the cap binds somewhere
+    with pytest.raises(ValueError, match="order='far'"):
+        cube_neighbors(q, s, 0.5, order="far")
+
+
+def test_local_interpolation_breaks_distance_ties_as_the_kernel():
+    """On a lattice many neighbours are equally far from a sub-voxel centre; the kernel keeps the
+    earlier one in its list (strict <), which with order "first" is the lower index. Exactly
+    representable coordinates, so the ties are exact in both codes."""
+    g = torch.arange(0, 2.5, 0.5)
+    s = torch.cartesian_prod(g, g, g)                                   # 125 lattice points
+    q = torch.tensor([[1.0, 1.0, 1.0], [0.5, 1.5, 1.0], [1.25, 0.75, 1.0]])
+    f = torch.randn(len(s), 3, generator=torch.Generator().manual_seed(9))
+    got = local_interpolation(q, s, f, [2, 2, 2], 0.5, max_neighbors=1000, neighbor_order="first")
+    want = _ref_local_interpolation(q, s, f, [2, 2, 2], 0.5)
+    assert torch.allclose(got, want, atol=1e-6)
+    # ties did occur: some centre has its 1st and 2nd neighbours at the same distance
+    offsets = want[..., f.shape[1]:].reshape(len(q), -1, 3, 3)
+    d = (offsets ** 2).sum(-1)
+    assert bool((d[..., 0] == d[..., 1]).any())
+
+
 # -- keypoints ---------------------------------------------------------------------------------------------
 def test_points_near_rois_and_sector_fps_follow_openpcdet():
     pts = torch.cat([(torch.rand(500, 3, generator=torch.Generator().manual_seed(8)) - 0.5) * 40,

@@ -97,6 +97,11 @@ def load_openpcdet(path_or_state_dict: str | os.PathLike | Mapping[str, Any], we
                    overrides: list[str] | None = None) -> PVRCNNPlusPlus:
     """Build ``model=pv_rcnn_pp`` from an OpenPCDet PV-RCNN++ checkpoint (KITTI config), in eval mode.
 
+    The model keeps a crowded cube's first 1000 support points in storage order, as OpenPCDet's
+    kernel (``neighbor_order=first``; the config's default keeps the nearest): with it the keypoint
+    features, RoI-head outputs and final boxes equal OpenPCDet's on a real KITTI frame
+    (docs/detectors.md, "OpenPCDet equivalence"). ``overrides`` come after and may change it.
+
     Args:
         path_or_state_dict: a checkpoint file, the dict ``torch.load`` gives, or its ``model_state``.
         weights_only: passed to ``torch.load`` (keep True unless you trust the file).
@@ -104,5 +109,5 @@ def load_openpcdet(path_or_state_dict: str | os.PathLike | Mapping[str, Any], we
     Raises:
         CheckpointMismatchError: listing unexpected, missing and mis-shaped keys.
     """
-    model = build_detector(compose_model("pv_rcnn_pp", overrides))
+    model = build_detector(compose_model("pv_rcnn_pp", ["model.neighbor_order=first", *(overrides or [])]))
     return load_openpcdet_into(model, path_or_state_dict, weights_only).eval()

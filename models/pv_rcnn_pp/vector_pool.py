@@ -19,8 +19,12 @@ per sub-voxel, so position is kept) and shared MLPs. Two ways to fill a sub-voxe
 
 Input channels are first reduced by summing groups of ``num_reduced_channels`` (as OpenPCDet).
 
-One documented difference: when more than ``max_neighbors`` (1000) support points lie in a
-query's cube, OpenPCDet keeps the first 1000 in storage order, this keeps the 1000 nearest.
+When more than ``max_neighbors`` (1000) support points lie in a query's cube, OpenPCDet's kernel
+keeps the first 1000 in storage order; ``neighbor_order="first"`` does the same, the default
+``"nearest"`` keeps the 1000 nearest (order-free, and what a small cap such as ``pv_rcnn_pp_cpu``'s
+32 needs). Among equally distant neighbours the earlier one in that list is taken, as the
+kernel's strict comparisons do. With ``"first"`` the keypoint features equal OpenPCDet's
+bit for bit on a real KITTI frame (docs/detectors.md, "OpenPCDet equivalence").
 Neighbour search hashes the support points into cells (:func:`cube_pairs`), so only nearby pairs
 are ever formed; everything is vectorized, with a loop over frames only.
 """
@@ -82,8 +86,13 @@ def cube_pairs(centers: Tensor, points: Tensor, half: float) -> tuple[Tensor, Te
     return qi[perm], pj[perm]
 
 
-def cube_neighbors(centers: Tensor, points: Tensor, half: float, max_neighbors: int = 1000) -> tuple[Tensor, Tensor]:
-    """The support points inside the cube of half-size ``half`` around each centre, nearest first.
+NEIGHBOR_ORDERS = ("nearest", "first")
+
+
+def cube_neighbors(centers: Tensor, points: Tensor, half: float, max_neighbors: int = 1000,
+                   order: str = "nearest") -> tuple[Tensor, Tensor]:
+    """The support points inside the cube of half-size ``half`` around each centre, nearest first
+    (``order="nearest"``) or in index order (``"first"``, OpenPCDet's kernel), at most ``max_neighbors``.
 
     Args:
         centers: (M, 3); points: (N, 3).
@@ -95,9 +104,14 @@ def cube_neighbors(centers: Tensor, points: Tensor, half: float, max_neighbors: 
     qi, pj = cube_pairs(centers, points, half)
     if qi.numel() == 0:
         return centers.new_zeros((M, 0), dtype=torch.long), centers.new_zeros((M, 0), dtype=torch.bool)
-    d2 = ((points[pj] - centers[qi]) ** 2).sum(-1)
-    by_dist = torch.sort(d2, stable=True).indices
-    by_centre = by_dist[torch.sort(qi[by_dist], stable=True).indices]               # centre, then distance
+    if order not in NEIGHBOR_ORDERS:
+        raise ValueError(f"cube_neighbors: order={order!r}: choose from {NEIGHBOR_ORDERS}")
+    if order == "first":
+        by_centre = torch.argsort(qi * points.shape[0] + pj)                            # centre, then index
+    else:
+        d2 = ((points[pj] - centers[qi]) ** 2).sum(-1)
+        by_dist = torch.sort(d2, stable=True).indices
+        by_centre = by_dist[torch.sort(qi[by_dist], stable=True).indices]           # centre, then distance
     qi, pj = qi[by_centre], pj[by_centre]
     count = torch.bincount(qi, minlength=M)
     rank = torch.arange(qi.numel(), device=qi.device) - (count.cumsum(0) - count)[qi]
@@ -119,19 +133,33 @@ def sub_voxel_centres(num_voxels: Sequence[int], radius: float, device: torch.de
     return torch.stack([gx.reshape(-1), gy.reshape(-1), gz.reshape(-1)], dim=1)
 
 
+def _three_nearest(d2: Tensor) -> tuple[Tensor, Tensor]:
+    """The min(3, K) smallest of (m, T, K) along K, ascending; on ties the lower position (the
+    kernel keeps the earlier neighbour: strict ``<``). ``topk`` orders ties as it likes."""
+    d2 = d2.clone()
+    vals, pos = [], []
+    for _ in range(min(3, d2.shape[2])):          # three passes over K, not a loop over points
+        v, i = d2.min(dim=2, keepdim=True)        # torch.min returns the first minimal index
+        vals.append(v), pos.append(i)
+        d2.scatter_(2, i, float("inf"))
+    return torch.cat(vals, 2), torch.cat(pos, 2)
+
+
 def local_interpolation(query: Tensor, support: Tensor, features: Tensor, num_voxels: Sequence[int],
-                        radius: float, distance_multiplier: float = 2.0, max_neighbors: int = 1000) -> Tensor:
+                        radius: float, distance_multiplier: float = 2.0, max_neighbors: int = 1000,
+                        neighbor_order: str = "nearest") -> Tensor:
     """One frame's local-interpolation vectors.
 
     Args:
         query: (M, 3); support: (N, 3); features: (N, C).
+        neighbor_order: which ``max_neighbors`` of a crowded cube are kept (:func:`cube_neighbors`).
     Returns:
         (M, T, C + 9): per sub-voxel the interpolated feature, then the three offsets.
     """
     offsets = sub_voxel_centres(num_voxels, radius, query.device)                  # (T, 3)
     T, C = offsets.shape[0], features.shape[1]
     out = features.new_zeros((query.shape[0], T, C + 9))
-    idx, valid = cube_neighbors(query, support, radius * distance_multiplier, max_neighbors)
+    idx, valid = cube_neighbors(query, support, radius * distance_multiplier, max_neighbors, neighbor_order)
     K = idx.shape[1]
     if K == 0:
         return out
@@ -140,7 +168,7 @@ def local_interpolation(query: Tensor, support: Tensor, features: Tensor, num_vo
         cand = support[idx[s:e]]                                                    # (m, K, 3)
         d2 = sum((centres[:, :, None, a] - cand[:, None, :, a]) ** 2 for a in range(3))   # (m, T, K)
         d2 = d2.masked_fill(~valid[s:e, None, :], float("inf"))
-        best, pos = d2.topk(min(3, K), dim=2, largest=False, sorted=True)
+        best, pos = _three_nearest(d2)
         if K < 3:
             pad = 3 - K
             best = torch.cat([best, best[..., :1].expand(-1, -1, pad)], dim=2)
@@ -204,6 +232,8 @@ class VectorPool(nn.Module):
         local_aggregation_type: ``local_interpolation`` or ``voxel_random_choice``.
         num_channels_of_local_aggregation: channels per sub-voxel after the grouped conv.
         post_mlps: widths of the 1x1 conv + BN + ReLU layers after it.
+        max_neighbors, neighbor_order: the cap on a query's cube and which points it keeps
+            (:func:`cube_neighbors`; local interpolation only).
     Module names (``separate_local_aggregation_layer``, ``post_mlps``) are OpenPCDet's, so its
     weights load one to one.
     """
@@ -211,7 +241,7 @@ class VectorPool(nn.Module):
     def __init__(self, input_channels: int, num_local_voxel: Sequence[int], radius: float,
                  local_aggregation_type: str = "local_interpolation", num_reduced_channels: int | None = None,
                  num_channels_of_local_aggregation: int = 32, post_mlps: Sequence[int] = (128,),
-                 max_neighbors: int = 1000) -> None:
+                 max_neighbors: int = 1000, neighbor_order: str = "nearest") -> None:
         super().__init__()
         if local_aggregation_type not in LOCAL_AGGREGATION_TYPES:
             raise ValueError(f"local_aggregation_type={local_aggregation_type!r}: choose from {LOCAL_AGGREGATION_TYPES}")
@@ -220,7 +250,10 @@ class VectorPool(nn.Module):
             raise ValueError(f"VectorPool: input_channels={input_channels} is not a multiple of "
                              f"num_reduced_channels={self.reduced}")
         self.num_local_voxel = [int(n) for n in num_local_voxel]
+        if neighbor_order not in NEIGHBOR_ORDERS:
+            raise ValueError(f"neighbor_order={neighbor_order!r}: choose from {NEIGHBOR_ORDERS}")
         self.radius, self.kind, self.max_neighbors = float(radius), local_aggregation_type, int(max_neighbors)
+        self.neighbor_order = neighbor_order
         self.total_voxels = self.num_local_voxel[0] * self.num_local_voxel[1] * self.num_local_voxel[2]
         extra = 9 if local_aggregation_type == "local_interpolation" else 3
         c_in = (self.reduced + extra) * self.total_voxels
@@ -241,7 +274,7 @@ class VectorPool(nn.Module):
         feats = features.view(features.shape[0], features.shape[1] // self.reduced, self.reduced).sum(1)
         if self.kind == "local_interpolation":
             vec = local_interpolation(query, support, feats, self.num_local_voxel, self.radius,
-                                      max_neighbors=self.max_neighbors)
+                                      max_neighbors=self.max_neighbors, neighbor_order=self.neighbor_order)
         else:
             vec = voxel_random_choice(query, support, feats, self.num_local_voxel, self.radius)
         return vec.reshape(query.shape[0], -1)
@@ -266,7 +299,8 @@ class VectorPoolMSG(nn.Module):
 
     def __init__(self, input_channels: int, groups: Sequence[dict], msg_post_mlps: Sequence[int] = (128,),
                  local_aggregation_type: str = "local_interpolation", num_reduced_channels: int | None = None,
-                 num_channels_of_local_aggregation: int = 32, max_neighbors: int = 1000) -> None:
+                 num_channels_of_local_aggregation: int = 32, max_neighbors: int = 1000,
+                 neighbor_order: str = "nearest") -> None:
         super().__init__()
         if not groups:
             raise ValueError("VectorPoolMSG needs at least one group")
@@ -274,7 +308,8 @@ class VectorPoolMSG(nn.Module):
         c = 3
         for k, g in enumerate(groups):
             layer = VectorPool(input_channels, g["num_local_voxel"], g["radius"], local_aggregation_type,
-                               num_reduced_channels, num_channels_of_local_aggregation, g["post_mlps"], max_neighbors)
+                               num_reduced_channels, num_channels_of_local_aggregation, g["post_mlps"], max_neighbors,
+                               neighbor_order)
             self.add_module(f"layer_{k}", layer)
             c += layer.out_channels
         layers: list[nn.Module] = []

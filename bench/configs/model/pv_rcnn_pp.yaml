@@ -14,6 +14,8 @@ name: pv_rcnn_pp
 num_keypoints: 4096
 roi_grid_size: 6
 max_neighbors: 1000     # support points a keypoint's cube keeps (OpenPCDet's kernel buffer)
+neighbor_order: nearest # which of them when more lie in it: nearest | first (storage order, OpenPCDet's kernel;
+                        # models.pv_rcnn_pp.load_openpcdet sets first)
 
 head:
   peak_kernel: 1        # OpenPCDet's CenterHead decode has no max-pool peak extraction
@@ -51,6 +53,7 @@ detector:
         num_channels_of_local_aggregation: 32
         msg_post_mlps: [32]
         max_neighbors: ${model.max_neighbors}
+        neighbor_order: ${model.neighbor_order}
         groups:
           - {num_local_voxel: [2, 2, 2], radius: 0.2, post_mlps: [32, 32]}
           - {num_local_voxel: [3, 3, 3], radius: 0.4, post_mlps: [32, 32]}
@@ -61,6 +64,7 @@ detector:
         num_channels_of_local_aggregation: 32
         msg_post_mlps: [128]
         max_neighbors: ${model.max_neighbors}
+        neighbor_order: ${model.neighbor_order}
         groups:
           - {num_local_voxel: [3, 3, 3], radius: 1.2, post_mlps: [64, 64]}
           - {num_local_voxel: [3, 3, 3], radius: 2.4, post_mlps: [64, 64]}
@@ -71,6 +75,7 @@ detector:
         num_channels_of_local_aggregation: 32
         msg_post_mlps: [128]
         max_neighbors: ${model.max_neighbors}
+        neighbor_order: ${model.neighbor_order}
         groups:
           - {num_local_voxel: [3, 3, 3], radius: 2.4, post_mlps: [64, 64]}
           - {num_local_voxel: [3, 3, 3], radius: 4.8, post_mlps: [64, 64]}
