@@ -204,6 +204,25 @@ def test_kitti_config_has_openpcdets_numbers():
     assert det.proposals.train_numbers == (9000, 512, 0.8) and det.proposals.test_numbers == (1024, 100, 0.7)
     assert det.roi_head.target_sampler.roi_per_image == 128
     assert det.roi_head.shared_fc_layer[0].weight.shape == (256, 128 * 216, 1)
+    assert det.head.center_limit_range == [-75.2, -75.2, -2.0, 75.2, 75.2, 4.0]   # POST_CENTER_LIMIT_RANGE
+
+
+def test_center_limit_range_drops_peaks_centred_outside():
+    """OpenPCDet's POST_CENTER_LIMIT_RANGE: a decoded box whose centre z is outside [-2, 4] goes."""
+    det = build_detector(compose_model("pv_rcnn_pp_cpu", SMALL))
+    head = det.head
+    torch.manual_seed(0)
+    out = head(torch.randn(1, det.backbone.out_channels, head.grid.height, head.grid.width))
+    z = torch.full_like(out.center_z, 0.0)
+    z[..., : head.grid.height // 2, :] = 5.0                                  # half the map above z = 4
+    out = out._replace(center_z=z)
+    head.center_limit_range = None
+    every = head.decode(out, 50)[0]
+    head.center_limit_range = [-75.2, -75.2, -2.0, 75.2, 75.2, 4.0]
+    kept = head.decode(out, 50)[0]
+    high = every.boxes[:, 2] > 4.0
+    assert high.any() and (~high).any()
+    assert torch.equal(kept.boxes, every.boxes[~high]) and torch.equal(kept.scores, every.scores[~high])
 
 
 def _frame(seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -127,11 +127,14 @@ class CenterHead(DenseHead):
         gaussian_overlap, min_radius: heatmap Gaussian radius (CenterPoint: 0.1, 2).
         cls_weight, loc_weight, code_weights: loss weights (8 codes: dx, dy, z, log l, w, h, cos, sin).
         peak_kernel: max-pool window of peak extraction in decode (1 disables it).
+        center_limit_range: (x0, y0, z0, x1, y1, z1): decode drops boxes whose centre lies outside
+            (OpenPCDet's ``POST_CENTER_LIMIT_RANGE``); None keeps every peak.
     """
 
     def __init__(self, in_channels: int, grid: BEVGrid, class_names: Sequence[str], shared_channels: int = 64,
                  num_conv: int = 2, gaussian_overlap: float = 0.1, min_radius: int = 2, cls_weight: float = 1.0,
-                 loc_weight: float = 2.0, code_weights: Sequence[float] | None = None, peak_kernel: int = 3) -> None:
+                 loc_weight: float = 2.0, code_weights: Sequence[float] | None = None, peak_kernel: int = 3,
+                 center_limit_range: Sequence[float] | None = None) -> None:
         super().__init__(grid, class_names)
         self.coder = CenterCoder(grid)
         self.gaussian_overlap, self.min_radius = gaussian_overlap, min_radius
@@ -143,6 +146,9 @@ class CenterHead(DenseHead):
         if peak_kernel < 1 or peak_kernel % 2 == 0:
             raise ValueError(f"center head: peak_kernel must be odd and >= 1, got {peak_kernel}")
         self.peak_kernel = peak_kernel
+        if center_limit_range is not None and len(center_limit_range) != 6:
+            raise ValueError(f"center head: center_limit_range needs 6 numbers, got {list(center_limit_range)}")
+        self.center_limit_range = None if center_limit_range is None else [float(v) for v in center_limit_range]
         self.shared_conv = nn.Sequential(nn.Conv2d(in_channels, shared_channels, 3, padding=1, bias=True),
                                          nn.BatchNorm2d(shared_channels), nn.ReLU())
         # -2.19 = logit of 0.1: CenterPoint's heatmap prior.
@@ -201,7 +207,8 @@ class CenterHead(DenseHead):
 
     @torch.no_grad()
     def decode(self, output: CenterHeadOutput, top_k: int) -> list[Detections]:
-        """The ``top_k`` heatmap peaks of each frame (over all classes) decoded to LiDAR boxes."""
+        """The ``top_k`` heatmap peaks of each frame (over all classes) decoded to LiDAR boxes
+        (fewer where ``center_limit_range`` drops some)."""
         heat = torch.sigmoid(output.heatmap)
         B, C, H, W = heat.shape
         if self.peak_kernel > 1:
@@ -213,4 +220,8 @@ class CenterHead(DenseHead):
         codes = output.codes().flatten(2)                                           # (B, 8, H*W)
         picked = codes.gather(2, cell[:, None, :].expand(-1, codes.shape[1], -1)).transpose(1, 2)
         boxes = self.coder.decode(row, col, picked)
-        return [Detections(boxes[b], scores[b], label[b]) for b in range(B)]
+        if self.center_limit_range is None:
+            return [Detections(boxes[b], scores[b], label[b]) for b in range(B)]
+        lo, hi = boxes.new_tensor(self.center_limit_range[:3]), boxes.new_tensor(self.center_limit_range[3:])
+        keep = ((boxes[..., :3] >= lo) & (boxes[..., :3] <= hi)).all(-1)             # (B, k)
+        return [Detections(boxes[b][keep[b]], scores[b][keep[b]], label[b][keep[b]]) for b in range(B)]

@@ -19,6 +19,7 @@ neighbor_order: nearest # which of them when more lie in it: nearest | first (st
 
 head:
   peak_kernel: 1        # OpenPCDet's CenterHead decode has no max-pool peak extraction
+  center_limit_range: [-75.2, -75.2, -2, 75.2, 75.2, 4]   # its POST_CENTER_LIMIT_RANGE: centres outside dropped
 
 detector:
   _target_: models.pv_rcnn_pp.detector.PVRCNNPlusPlus
