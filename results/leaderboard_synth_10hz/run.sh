@@ -74,3 +74,11 @@ python -m bench.train model=second_lite_cpu seed=0 eval.every=2 train.until_plat
     threads=1 train.progress=false results_dir=$R &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-21 night: the 20-epoch SECOND-lite resumed from its epoch-2 checkpoint (its config holds
+# train.epochs=5, the default when it started; train.max_epochs=20 sets the schedule), beside
+# pillarbin_ablation.sh (Pillar-Bin's Table-5 choices one at a time, 5 epochs, seed 0).
+python -m bench.train model=second_lite_cpu seed=0 eval.every=2 train.until_plateau=true train.max_epochs=20 \
+    threads=1 train.progress=false results_dir=$R resume=true &
+sh $R/pillarbin_ablation.sh &
+wait
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"

@@ -1,0 +1,8 @@
+- model=pillarbin_cpu
+- model.head.z_init=-1.0
+- seed=0
+- eval.every=1
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz
+- model.head.templates=false
