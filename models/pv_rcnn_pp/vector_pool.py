@@ -101,11 +101,11 @@ def cube_neighbors(centers: Tensor, points: Tensor, half: float, max_neighbors: 
         largest count over the centres) (K = 0 when no centre has a neighbour).
     """
     M = centers.shape[0]
+    if order not in NEIGHBOR_ORDERS:
+        raise ValueError(f"cube_neighbors: order={order!r}: choose from {NEIGHBOR_ORDERS}")
     qi, pj = cube_pairs(centers, points, half)
     if qi.numel() == 0:
         return centers.new_zeros((M, 0), dtype=torch.long), centers.new_zeros((M, 0), dtype=torch.bool)
-    if order not in NEIGHBOR_ORDERS:
-        raise ValueError(f"cube_neighbors: order={order!r}: choose from {NEIGHBOR_ORDERS}")
     if order == "first":
         by_centre = torch.argsort(qi * points.shape[0] + pj)                            # centre, then index
     else:
