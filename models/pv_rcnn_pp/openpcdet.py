@@ -98,9 +98,8 @@ def load_openpcdet(path_or_state_dict: str | os.PathLike | Mapping[str, Any], we
     """Build ``model=pv_rcnn_pp`` from an OpenPCDet PV-RCNN++ checkpoint (KITTI config), in eval mode.
 
     The model keeps a crowded cube's first 1000 support points in storage order, as OpenPCDet's
-    kernel (``neighbor_order=first``; the config's default keeps the nearest): with it the keypoint
-    features, RoI-head outputs and final boxes equal OpenPCDet's on a real KITTI frame
-    (docs/detectors.md, "OpenPCDet equivalence"). ``overrides`` come after and may change it.
+    kernel (``neighbor_order=first``; the config's default keeps the nearest), so that it computes
+    what OpenPCDet does (results/openpcdet_equivalence/). ``overrides`` come after and may change it.
 
     Args:
         path_or_state_dict: a checkpoint file, the dict ``torch.load`` gives, or its ``model_state``.

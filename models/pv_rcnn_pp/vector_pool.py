@@ -23,8 +23,8 @@ When more than ``max_neighbors`` (1000) support points lie in a query's cube, Op
 keeps the first 1000 in storage order; ``neighbor_order="first"`` does the same, the default
 ``"nearest"`` keeps the 1000 nearest (order-free, and what a small cap such as ``pv_rcnn_pp_cpu``'s
 32 needs). Among equally distant neighbours the earlier one in that list is taken, as the
-kernel's strict comparisons do. With ``"first"`` the keypoint features equal OpenPCDet's
-bit for bit on a real KITTI frame (docs/detectors.md, "OpenPCDet equivalence").
+kernel's strict comparisons do (both found by comparing with OpenPCDet's own modules,
+results/openpcdet_equivalence/).
 Neighbour search hashes the support points into cells (:func:`cube_pairs`), so only nearby pairs
 are ever formed; everything is vectorized, with a loop over frames only.
 """
