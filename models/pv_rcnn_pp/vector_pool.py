@@ -133,10 +133,10 @@ def sub_voxel_centres(num_voxels: Sequence[int], radius: float, device: torch.de
     return torch.stack([gx.reshape(-1), gy.reshape(-1), gz.reshape(-1)], dim=1)
 
 
-def _three_nearest(d2: Tensor) -> tuple[Tensor, Tensor]:
+def _three_nearest_(d2: Tensor) -> tuple[Tensor, Tensor]:
     """The min(3, K) smallest of (m, T, K) along K, ascending; on ties the lower position (the
-    kernel keeps the earlier neighbour: strict ``<``). ``topk`` orders ties as it likes."""
-    d2 = d2.clone()
+    kernel keeps the earlier neighbour: strict ``<``). ``topk`` orders ties as it likes.
+    Overwrites the picked entries of ``d2`` (a temporary of the caller's: no copy on this path)."""
     vals, pos = [], []
     for _ in range(min(3, d2.shape[2])):          # three passes over K, not a loop over points
         v, i = d2.min(dim=2, keepdim=True)        # torch.min returns the first minimal index
@@ -168,7 +168,7 @@ def local_interpolation(query: Tensor, support: Tensor, features: Tensor, num_vo
         cand = support[idx[s:e]]                                                    # (m, K, 3)
         d2 = sum((centres[:, :, None, a] - cand[:, None, :, a]) ** 2 for a in range(3))   # (m, T, K)
         d2 = d2.masked_fill(~valid[s:e, None, :], float("inf"))
-        best, pos = _three_nearest(d2)
+        best, pos = _three_nearest_(d2)                                        # d2 is spent
         if K < 3:
             pad = 3 - K
             best = torch.cat([best, best[..., :1].expand(-1, -1, pad)], dim=2)
