@@ -16,7 +16,13 @@ from models.pointpillars.openpcdet import CheckpointMismatchError
 from models.pv_rcnn_pp.detector import PVRCNNPlusPlus
 from models.pv_rcnn_pp.keypoints import KeypointForegroundHead, Keypoints, bilinear_bev, points_near_rois, sector_fps
 from models.pv_rcnn_pp.openpcdet import check_against, map_openpcdet_state_dict
-from models.pv_rcnn_pp.vector_pool import cube_neighbors, local_interpolation, sub_voxel_centres, voxel_random_choice
+from models.pv_rcnn_pp.vector_pool import (
+    cube_neighbors,
+    cube_pairs,
+    local_interpolation,
+    sub_voxel_centres,
+    voxel_random_choice,
+)
 from models.two_stage.ops import farthest_point_sample
 from models.types import FramePredictions
 
@@ -103,6 +109,19 @@ def test_cube_neighbors_are_the_nearest_inside_the_cube():
     assert torch.equal(idx[valid], ref_i[valid])
     assert cube_neighbors(q, s[:0], 0.5)[0].shape == (25, 0)
 
+
+
+def test_cube_pairs_in_runs_of_centres_equal_all_at_once():
+    """A small candidate budget splits the centres into many runs (one centre at a time at
+    budget 1); the pairs must not change, and must be every pair inside the cube."""
+    q, s = _cloud(40, 8), _cloud(300, 9)
+    whole = cube_pairs(q, s, 0.6)
+    inside = ((s[None] - q[:, None]).abs() <= 0.6).all(-1)
+    ref = torch.nonzero(inside, as_tuple=True)                  # by centre, then point index
+    assert torch.equal(whole[0], ref[0]) and torch.equal(whole[1], ref[1]) and len(ref[0]) > 40
+    for budget in (1, 50, 777):
+        runs = cube_pairs(q, s, 0.6, budget=budget)
+        assert torch.equal(runs[0], whole[0]) and torch.equal(runs[1], whole[1])
 
 
 def test_cube_neighbors_first_keeps_the_lowest_indices():

@@ -45,12 +45,14 @@ def _chunks(total: int, per_row: int, budget: int = 1 << 23) -> list[tuple[int, 
     return [(s, min(s + step, total)) for s in range(0, total, step)]
 
 
-def cube_pairs(centers: Tensor, points: Tensor, half: float) -> tuple[Tensor, Tensor]:
+def cube_pairs(centers: Tensor, points: Tensor, half: float, budget: int = 1 << 24) -> tuple[Tensor, Tensor]:
     """Every (centre, point) pair with the point inside the axis-aligned cube of half-size
     ``half`` around the centre (|dx|, |dy|, |dz| <= half, as OpenPCDet's cube test).
 
     Points are hashed into cells of side ``2 * half``, so a cube overlaps at most 2 x 2 x 2 cells;
-    only the points of those cells are tested (no (M, N) temporary).
+    only the points of those cells are tested (no (M, N) temporary), and the candidates are
+    formed for runs of centres of about ``budget`` candidates at a time (RoI grids crowded on the
+    keypoints near proposals reach hundreds of millions of candidates otherwise).
 
     Args:
         centers: (M, 3); points: (N, 3).
@@ -72,18 +74,34 @@ def cube_pairs(centers: Tensor, points: Tensor, half: float) -> tuple[Tensor, Te
     inside = ((cells >= 0) & (cells < dims)).all(-1)
     ckey = ((cells[..., 0] * dims[1] + cells[..., 1]) * dims[2] + cells[..., 2]).reshape(-1)
     lo = torch.searchsorted(sorted_key, ckey, side="left")
-    cnt = (torch.searchsorted(sorted_key, ckey, side="right") - lo) * inside.reshape(-1)
-    total = int(cnt.sum())
-    if total == 0:
-        return empty, empty
-    slot = torch.repeat_interleave(torch.arange(cnt.numel(), device=centers.device), cnt)
-    within = torch.arange(total, device=centers.device) - torch.repeat_interleave(cnt.cumsum(0) - cnt, cnt)
-    qi, pj = slot // 8, order[lo[slot] + within]
-    keep = ((points[pj] - centers[qi]).abs() <= half).all(-1)
-    qi, pj = qi[keep], pj[keep]
-    # Order by centre, then point index (what the selection rules below rely on).
+    cnt = (torch.searchsorted(sorted_key, ckey, side="right") - lo) * inside.reshape(-1)   # (M * 8,)
+    per_centre = cnt.view(-1, 8).sum(1).cumsum(0)
+    qis, pjs = [], []
+    start = 0
+    while start < centers.shape[0]:
+        before = int(per_centre[start - 1]) if start else 0
+        end = max(start + 1, int(torch.searchsorted(per_centre, before + budget, side="right")))
+        q, p = _pairs_of_slots(cnt[start * 8:end * 8], lo[start * 8:end * 8], order)
+        q = q + start
+        keep = ((points[p] - centers[q]).abs() <= half).all(-1)
+        qis.append(q[keep]), pjs.append(p[keep])
+        start = end
+    qi, pj = torch.cat(qis), torch.cat(pjs)
+    # Order by centre, then point index (what the selection rules below rely on); runs are in
+    # centre order already.
     perm = torch.sort(qi * points.shape[0] + pj).indices
     return qi[perm], pj[perm]
+
+
+def _pairs_of_slots(cnt: Tensor, lo: Tensor, order: Tensor) -> tuple[Tensor, Tensor]:
+    """Candidate (centre, point) pairs of a run of (centre, cell) slots, 8 per centre: slot s
+    holds ``cnt[s]`` points, ``order[lo[s]:lo[s] + cnt[s]]``. Centres counted from the run's first."""
+    total = int(cnt.sum())
+    if total == 0:
+        return cnt.new_zeros(0), cnt.new_zeros(0)
+    slot = torch.repeat_interleave(torch.arange(cnt.numel(), device=cnt.device), cnt)
+    within = torch.arange(total, device=cnt.device) - torch.repeat_interleave(cnt.cumsum(0) - cnt, cnt)
+    return slot // 8, order[lo[slot] + within]
 
 
 NEIGHBOR_ORDERS = ("nearest", "first")

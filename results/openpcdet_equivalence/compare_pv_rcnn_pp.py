@@ -11,10 +11,12 @@ OpenPCDet's test-time input: the points cropped to the range, voxelized by spcon
 (OpenPCDet's VoxelGeneratorWrapper) for OpenPCDet, by our voxelizer for ours.
 
 Random weights place the first stage's peaks anywhere, mostly on empty cells whose heatmap
-logits all tie; so both heatmaps get the same additive map, log(1 + voxels under the cell) plus
-a 1e-3 uniform jitter (seed 1), before decoding, so that the RoIs sit where the points are. The
-raw maps are compared before it. (With the calibrated BatchNorm statistics the logits reach 18,
-where float32's sigmoid is exactly 1, so scores still tie: see README.md.) Our proposal layer is set to what OpenPCDet's
+logits all tie, saturate float32's sigmoid where they are large (calibrated BatchNorm statistics
+give logits of 13-18) and give boxes of 10^9 m (log-sizes of 20-37). So both first stages' raw
+maps get the same elementwise steering in a hook before decoding: hm * 0.25 + log(1 + voxels
+under the cell) + a 1e-3 uniform jitter (seed 1) - 5, and center, center_z, dim * 0.05
+(--logit-scale, --logit-shift, --box-scale), so that the RoIs sit where the points are with
+untied scores and sane sizes. The raw maps are compared before it. Our proposal layer is set to what OpenPCDet's
 run does with a CenterHead first stage (the top 500 peaks, score >= 0.01, NMS 0.7, <= 500 RoIs).
 """
 from __future__ import annotations
@@ -141,6 +143,7 @@ def heatmap_offset(batch: dict, shape: tuple) -> torch.Tensor:
 
 
 def compare(args) -> dict:
+    torch.manual_seed(0)                 # OpenPCDet's random initial weights: the same every run
     theirs, cfg = build_pv_rcnn_plusplus(args.openpcdet)
     import pcdet.ops.iou3d_nms.iou3d_nms_utils as iou3d_nms_utils
     import pcdet.ops.pointnet2.pointnet2_stack.pointnet2_utils as pointnet2_utils
@@ -150,7 +153,6 @@ def compare(args) -> dict:
     cuda_standins.install(pointnet2_utils.pointnet2)
     iou3d_nms_utils.iou3d_nms_cuda.nms_gpu = nms_gpu_cpu
 
-    torch.manual_seed(0)
     theirs.eval()
     ours = load_openpcdet({k: v.clone() for k, v in theirs.state_dict().items()},
                           overrides=[f"model.neighbor_order={args.neighbor_order}"]).eval()
@@ -164,14 +166,22 @@ def compare(args) -> dict:
 
     raw: dict = {}
 
+    def steer(hm):
+        """The same elementwise map for both (exact in float: equal inputs, equal outputs)."""
+        return hm * args.logit_scale + heatmap_offset(batch, tuple(hm.shape)) + args.logit_shift
+
+    box_maps = (("center", "center"), ("center_z", "center_z"), ("dim", "dim"))   # theirs, ours
+
     def their_hook(mod, inp, out):
         raw["theirs"] = {k: v.clone() for k, v in out.items()}
-        out["hm"] = out["hm"] + heatmap_offset(batch, tuple(out["hm"].shape))
+        out["hm"] = steer(out["hm"])
+        for t, _ in box_maps:
+            out[t] = out[t] * args.box_scale
         return out
 
     def our_hook(mod, inp, out):
         raw["ours"] = out
-        return out._replace(heatmap=out.heatmap + heatmap_offset(batch, tuple(out.heatmap.shape)))
+        return out._replace(heatmap=steer(out.heatmap), **{o: getattr(out, o) * args.box_scale for _, o in box_maps})
 
     theirs.dense_head.heads_list[0].register_forward_hook(their_hook)
     ours.head.register_forward_hook(our_hook)
@@ -193,6 +203,8 @@ def compare(args) -> dict:
 
     rep: dict = {"frame": args.frame.split("shared/")[-1], "points": int(len(points)),
                  "neighbor_order": args.neighbor_order,
+                 "heatmap_logits": {"scale": args.logit_scale, "shift": args.logit_shift},
+                 "box_maps_scale": args.box_scale,
                  "seconds": {"openpcdet_on_cpu": round(t1 - t0, 1), "ours": round(t2 - t1, 1)}}
     ca, fa = by_coords(voxels.coords, voxels.features.sum(1) / voxels.num_points[:, None].clamp_min(1))
     cb, fb = by_coords(batch["voxel_coords"], batch["voxel_features"])
@@ -211,7 +223,8 @@ def compare(args) -> dict:
     n = len(r.boxes)
     rep["rois"] = {"count": [n, int(batch["rois"].shape[1])], "boxes": diff(r.boxes, batch["rois"][0, :n]),
                    "scores": diff(r.scores, batch["roi_scores"][0, :n]),
-                   "labels_equal": bool(torch.equal(r.labels + 1, batch["roi_labels"][0, :n].long()))}
+                   "labels_equal": bool(torch.equal(r.labels + 1, batch["roi_labels"][0, :n].long())),
+                   "tied_scores": int(len(r.scores) - len(torch.unique(r.scores)))}
     kp = second.keypoints
     rep["keypoints"] = {"count": [int(len(kp.xyz)), int(len(batch["point_coords"]))],
                         "xyz": diff(kp.xyz, batch["point_coords"][:, 1:4]),
@@ -246,6 +259,12 @@ def main() -> None:
     ap.add_argument("--openpcdet", default=os.environ.get("OPENPCDET", ""), help="OpenPCDet checkout (repository root)")
     ap.add_argument("--frame", default=str(HERE.parents[2] / "shared/kitti_samples/training/velodyne_reduced/000134.bin"))
     ap.add_argument("--neighbor-order", default="first", choices=["first", "nearest"])
+    ap.add_argument("--logit-scale", type=float, default=0.25,
+                    help="heatmap logits times this, before the offset (1: raw; 17.9 saturates float32's sigmoid)")
+    ap.add_argument("--logit-shift", type=float, default=-5.0, help="added to the heatmap logits after the offset")
+    ap.add_argument("--box-scale", type=float, default=0.05,
+                    help="center, center_z and dim maps times this (random weights give offsets of 30 cells "
+                         "and log-sizes of 34; 1: raw)")
     ap.add_argument("--out", default=str(HERE / "pv_rcnn_pp_000134.json"))
     args = ap.parse_args()
     if not args.openpcdet:
