@@ -241,7 +241,8 @@ def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir
                         max_frames: int | None = None, device: str = "cpu",
                         bf16_stages: Sequence[str] | None = None, runtime: str = "torch",
                         onnx: str | Path | None = None, threads: int | None = None,
-                        calibration_frames: int = 8, num_rois: int | None = None) -> dict[str, Any]:
+                        calibration_frames: int = 8, num_rois: int | None = None,
+                        dataset_root: str | Path | None = None) -> dict[str, Any]:
     """Evaluate a trained checkpoint on its run's val split; writes and returns ``eval.json``.
 
     The run's own ``eval`` settings apply (so torch fp32 reproduces its AP), with ``precision``
@@ -251,12 +252,20 @@ def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir
     voxelizer and post-processing stay in torch), from the graphs of ``onnx`` (a ``bench.export``
     output of this checkpoint) or exported now. ``threads``: the runtime's threads (default torch's).
     ``num_rois``: a two-stage detector refines only its first K RoIs (the AP-at-K-RoIs study).
+    ``dataset_root``: score the run's val split as read from this KITTI root instead of the run's
+    (e.g. the same frames regenerated with another point order); it is read as it is (never
+    generated) and must hold the run's val split file.
     """
     check_choice(runtime, precision)
     if runtime != "torch" and engine.resolve_device(device) != "cpu":
         raise ValueError(f"runtime={runtime} runs on the CPU here; use device=cpu (got device={device})")
     loaded = load(checkpoint, device)
     cfg = loaded.cfg
+    if dataset_root is not None:
+        root = Path(dataset_root)
+        if not root.is_dir():
+            raise FileNotFoundError(f"dataset_root={dataset_root}: no such folder")
+        cfg.dataset.root, cfg.dataset.cache_root, cfg.dataset.generate = str(root), str(root), None
     if num_rois is not None:
         limit_rois(loaded.model, num_rois, str(cfg.model.name))
     stages = list(bf16_stages or DEFAULT_BF16_STAGES)
@@ -272,6 +281,7 @@ def evaluate_checkpoint(checkpoint: str | Path, precision: str = "fp32", out_dir
     record = {"checkpoint": loaded.checkpoint, "run_dir": str(loaded.run_dir), "model": cfg.model.name,
               "dataset": cfg.dataset.name, "runtime": runtime, "precision": precision,
               "bf16_stages": stages if precision == "bf16" else None, "deployed": deployed, "num_rois": num_rois,
+              "dataset_root": str(cfg.dataset.root),
               "device": engine.resolve_device(device),
               "ap": report.ap, "recall": report.recall, "val_frames": report.val_frames, "memory": report.memory,
               "speed": report.speed, "artifacts": report.artifacts, "skipped_frames": report.skipped_frames}

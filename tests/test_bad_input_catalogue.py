@@ -301,7 +301,8 @@ def case_generation_says_where_and_how_much(tmp_path: Path, cached_root) -> tupl
      ["sensor_overrides: None there, {'azimuth_step_deg': 0.17} asked"]),
     ("+dataset.generate.scene_config.cars=9.0", ["scene_config: None there, {'cars': 9.0} asked"]),
     ("+dataset.generate.val_fraction=0.5", ["val_fraction: None there, 0.5 asked"]),
-], ids=["sensor", "sensor_override", "scene", "split"])
+    ("dataset.generate.beam_order=bottom_first", ["beam_order: 'top_first' there, 'bottom_first' asked"]),
+], ids=["sensor", "sensor_override", "scene", "split", "beam_order"])
 def test_cached_generated_root_with_other_parameters(cached_root, override: str, needles: list[str]) -> None:
     """The block is compared with the one recorded at generation (generate.json); the root is
     pinned, since the default root's name also carries the sensor."""

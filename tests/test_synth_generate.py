@@ -118,3 +118,7 @@ def test_config_mirrors_the_python_defaults():
     assert OmegaConf.to_container(cfg.scene) == asdict(SceneConfig())
     assert (cfg.min_points, cfg.min_height_px) == (MIN_POINTS, MIN_HEIGHT_PX)
     assert cfg.sensor == "hdl64" and cfg.seed == 0
+    import inspect
+
+    from bench.synth.generate import generate
+    assert cfg.beam_order == inspect.signature(generate).parameters["beam_order"].default == "top_first"

@@ -127,3 +127,28 @@ def test_same_rng_same_scan():
     a = raycast.cast(scene, HDL64, np.random.default_rng(9))
     b = raycast.cast(scene, HDL64, np.random.default_rng(9))
     assert a.points.tobytes() == b.points.tobytes() and (a.hit == b.hit).all()
+
+
+def test_points_are_listed_top_beam_first_as_kitti():
+    """KITTI's HDL-64E files list the returns beam by beam from the top beam down (frame 000134:
+    +2 deg first); a voxelizer keeps a crowded voxel's first points at test time, so the order
+    decides which points a detector sees. ``bottom_first`` (the order before 2026-12-22) holds the
+    same points and draws: only the order differs."""
+    sensor = get_sensor("hdl64_10hz")
+    scene = sample_scene(np.random.default_rng(3), mount_height=sensor.mount_height)
+    top = raycast.cast(scene, sensor, np.random.default_rng(4))
+    bottom = raycast.cast(scene, sensor, np.random.default_rng(4), beam_order="bottom_first")
+    n_cols = len(ray_grid(sensor).azimuths)
+    row_top, row_bottom = top.ray_id // n_cols, bottom.ray_id // n_cols
+    assert (np.diff(row_top) <= 0).all() and (np.diff(row_bottom) >= 0).all()
+    assert row_top[0] > row_top[-1]                                      # several beams, top one first
+    same_row = np.diff(row_top) == 0
+    assert (np.diff(top.ray_id)[same_row] > 0).all()                     # a beam's returns in azimuth order
+    order = np.argsort(bottom.ray_id)
+    back = np.argsort(top.ray_id)
+    np.testing.assert_array_equal(top.points[back], bottom.points[order])
+    np.testing.assert_array_equal(top.hit[back], bottom.hit[order])
+    elev = np.arcsin(top.points[:, 2] / np.linalg.norm(top.points[:, :3], axis=1))
+    assert elev[: len(elev) // 10].mean() > elev[-len(elev) // 10:].mean() + 0.2
+    with pytest.raises(ValueError, match="beam_order='sideways'"):
+        raycast.cast(scene, sensor, np.random.default_rng(4), beam_order="sideways")

@@ -22,6 +22,7 @@ num_rois: null         # two-stage detectors: refine only the first K RoIs (the 
 out_dir: null          # default RUN/eval_<precision>/ (torch), RUN/eval_<runtime>_<precision>/
 max_frames: null       # first N val frames only (null: the run's own eval.max_frames)
 device: cpu            # cpu | cuda | auto
+dataset_root: null     # score the val split as read from this KITTI root (null: the run's own root)
 
 # Nothing but the files asked for (out=, out_dir=): no outputs/<timestamp>/ folder, no log file.
 defaults:

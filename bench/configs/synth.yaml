@@ -10,6 +10,7 @@ write_images: false    # also write training/image_2 depth/intensity renders
 min_points: 5          # fewer LiDAR points on an object -> DontCare
 min_height_px: 15.0    # lower 2D box -> DontCare (KITTI labels cars to ~70 m, ~15 px)
 progress: true
+beam_order: top_first  # each cloud beam by beam from the top beam down, as KITTI's files | bottom_first (before 2026-12-22)
 
 # fields of bench.synth.sensors.SensorPreset to change, e.g. {azimuth_step_deg: 0.17}
 sensor_overrides: {}

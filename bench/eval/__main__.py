@@ -50,7 +50,8 @@ def _checkpoint(cfg: DictConfig) -> None:
                               bf16_stages=tuple(cfg.bf16_stages), runtime=str(cfg.runtime), onnx=_abs(cfg.onnx),
                               threads=int(cfg.threads) if cfg.threads else None,
                               calibration_frames=int(cfg.calibration_frames),
-                              num_rois=int(cfg.num_rois) if cfg.num_rois is not None else None)
+                              num_rois=int(cfg.num_rois) if cfg.num_rois is not None else None,
+                              dataset_root=_abs(cfg.dataset_root))
     print(format_table(rec["ap"]))
     out = _abs(cfg.out_dir) or Path(rec["run_dir"]) / eval_dir_name(rec["runtime"], rec["precision"], rec["num_rois"])
     print(json.dumps({"eval_json": str(out / "eval.json"), "runtime": rec["runtime"], "precision": rec["precision"],

@@ -301,7 +301,8 @@ def ensure_sequence(cfg: SequenceConfig, seed: int, cache_dir: str | Path, name:
 
 # --------------------------------------------------------------------------- training set
 
-def _training_frame(index: int, seed: int, sensor_name: str, leader_size: Sequence[float]):
+def _training_frame(index: int, seed: int, sensor_name: str, leader_size: Sequence[float],
+                    beam_order: str = "top_first"):
     """One independent training frame: scene, scan and labels (deterministic in (seed, index))."""
     rng = np.random.default_rng([int(seed), int(index)])
     sensor = get_sensor(sensor_name)
@@ -326,18 +327,20 @@ def _training_frame(index: int, seed: int, sensor_name: str, leader_size: Sequen
         actors.append(Actor(S.car(at_origin_box((3.9, 1.63, 1.5), mount), rng), pose[None], "oncoming"))
     static = static_clutter(path, rng, (5.0, 140.0), mount, float(rng.uniform(0.5, 1.5)))
     scene, _ = frame_scene(actors, static, follower, 0, mount, sensor.max_range)
-    scan = cast(scene, sensor, rng)
+    scan = cast(scene, sensor, rng, beam_order)
     labels, _ = label_objects_indexed(scene, scan, kitti_calib(), IMAGE_SIZE)
     return scene, scan, labels
 
 
 def generate_training_set(out_dir: str | Path, num_frames: int = 300, seed: int = 0, sensor: str = "ugv32",
                           val_fraction: float = 0.25, leader_size: Sequence[float] = LEADER_SIZE,
-                          workers: int | None = None, progress: bool = True) -> dict[str, Any]:
+                          workers: int | None = None, progress: bool = True,
+                          beam_order: str = "top_first") -> dict[str, Any]:
     """Write a KITTI root of ``num_frames`` independent leader-follower frames (the layout of
     :func:`bench.synth.generate`: training/{velodyne,label_2,calib}, ImageSets/{train,val,trainval}.txt,
     plus ``ugv_leader_meta.json``). Frame i depends on (seed, i) only. ``workers`` is accepted for
-    the data layer's call signature; frames are simulated in this process (~30 ms each)."""
+    the data layer's call signature; frames are simulated in this process (~30 ms each).
+    ``beam_order``: the order of each cloud's points (:func:`bench.synth.raycast.cast`)."""
     root = Path(out_dir)
     for d in ("velodyne", "label_2", "calib"):
         (root / "training" / d).mkdir(parents=True, exist_ok=True)
@@ -346,7 +349,7 @@ def generate_training_set(out_dir: str | Path, num_frames: int = 300, seed: int 
     counts: dict[str, int] = {}
     points = 0
     for i in progress_bar(range(num_frames), desc="ugv_leader", unit="frame", disable=not progress):
-        _, scan, labels = _training_frame(i, seed, sensor, leader_size)
+        _, scan, labels = _training_frame(i, seed, sensor, leader_size, beam_order)
         fid = f"{i:06d}"
         write_points(root / "training" / "velodyne" / f"{fid}.bin", scan.points)
         write_label(root / "training" / "label_2" / f"{fid}.txt", labels)
@@ -357,7 +360,8 @@ def generate_training_set(out_dir: str | Path, num_frames: int = 300, seed: int 
     train, val = split_frames(num_frames, val_fraction, seed)
     for split, ids in (("train", train), ("val", val), ("trainval", list(range(num_frames)))):
         (root / "ImageSets" / f"{split}.txt").write_text("".join(f"{i:06d}\n" for i in ids))
-    summary = {"frames": num_frames, "sensor": sensor, "seed": int(seed), "leader_size": list(leader_size),
+    summary = {"frames": num_frames, "sensor": sensor, "seed": int(seed), "beam_order": beam_order,
+               "leader_size": list(leader_size),
                "points_per_frame": points / max(num_frames, 1), "labels": counts}
     (root / "ugv_leader_meta.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -26,7 +26,7 @@ def main(cfg: DictConfig) -> None:
                        scene_config=OmegaConf.to_container(cfg.scene, resolve=True),
                        sensor_overrides=OmegaConf.to_container(cfg.sensor_overrides, resolve=True),
                        min_points=int(cfg.min_points), min_height_px=float(cfg.min_height_px),
-                       progress=bool(cfg.progress))
+                       progress=bool(cfg.progress), beam_order=str(cfg.beam_order))
     print(json.dumps({"out_dir": str(out), "frames": summary["frames"], "labels": summary["labels"],
                       "points_per_frame_mean": round(summary["points_per_frame_mean"], 1)}))
 

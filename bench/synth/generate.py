@@ -37,7 +37,7 @@ from bench.io_atomic import atomic_write_bytes, atomic_write_json, atomic_write_
 from bench.progress import progress_bar
 from bench.synth.camera import IMAGE_SIZE, kitti_calib, render_image
 from bench.synth.labels import MIN_HEIGHT_PX, MIN_POINTS, label_objects
-from bench.synth.raycast import Scan, cast
+from bench.synth.raycast import BEAM_ORDERS, Scan, cast
 from bench.synth.sampling import SceneConfig, sample_scene
 from bench.synth.scene import GroundPlane, Scene
 from bench.synth.semantic import semantic_labels, write_semantic_labels
@@ -63,11 +63,13 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
 
 
 def simulate_frame(index: int, sensor: SensorPreset, seed: int = 0, scene_config: SceneConfig = SceneConfig(),
-                   min_points: int = MIN_POINTS, min_height_px: float = MIN_HEIGHT_PX) -> Frame:
-    """Sample, cast and label frame ``index`` (deterministic in (seed, index))."""
+                   min_points: int = MIN_POINTS, min_height_px: float = MIN_HEIGHT_PX,
+                   beam_order: str = "top_first") -> Frame:
+    """Sample, cast and label frame ``index`` (deterministic in (seed, index)); ``beam_order``
+    orders the returns (:func:`bench.synth.raycast.cast`)."""
     rng = frame_rng(seed, index)
     scene = sample_scene(rng, scene_config, mount_height=sensor.mount_height)
-    scan = cast(scene, sensor, rng)
+    scan = cast(scene, sensor, rng, beam_order)
     labels = label_objects(scene, scan, kitti_calib(), IMAGE_SIZE, min_points, min_height_px)
     return Frame(scene, scan, labels)
 
@@ -80,11 +82,13 @@ class _Job(NamedTuple):
     min_points: int
     min_height_px: float
     write_images: bool
+    beam_order: str
 
 
 def _write_frame(job: _Job, index: int) -> tuple[int, int, dict[str, int]]:
     """Simulate and write frame ``index``; returns (index, points, label-name counts)."""
-    frame = simulate_frame(index, job.sensor, job.seed, job.scene_config, job.min_points, job.min_height_px)
+    frame = simulate_frame(index, job.sensor, job.seed, job.scene_config, job.min_points, job.min_height_px,
+                           job.beam_order)
     root, name = Path(job.root) / "training", f"{index:06d}"
     write_points(root / "velodyne" / f"{name}.bin", frame.scan.points)
     write_label(root / "label_2" / f"{name}.txt", frame.labels)
@@ -128,7 +132,7 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
              workers: int | None = None, val_fraction: float = 0.25, write_images: bool = False,
              scene_config: SceneConfig | dict[str, Any] | None = None,
              sensor_overrides: dict[str, Any] | None = None, min_points: int = MIN_POINTS, min_height_px: float = MIN_HEIGHT_PX,
-             progress: bool = True) -> dict[str, Any]:
+             progress: bool = True, beam_order: str = "top_first") -> dict[str, Any]:
     """Write a KITTI-format root of ``num_frames`` simulated frames to ``out_dir``.
 
     Args:
@@ -143,6 +147,8 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
         sensor_overrides: fields of the preset to change, e.g. ``{"range_noise_std": 0.05}``.
         min_points, min_height_px: DontCare thresholds (see :mod:`bench.synth.labels`).
         progress: show a tqdm bar.
+        beam_order: the order of each cloud's points: ``top_first`` (KITTI's files) or
+            ``bottom_first`` (this generator before 2026-12-22); see :mod:`bench.synth.raycast`.
     Returns:
         summary dict (also stored in ``synth_meta.json``): frames, points and label counts.
     """
@@ -164,7 +170,10 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
     for d in dirs:
         (root / "training" / d).mkdir(parents=True, exist_ok=True)
     (root / "ImageSets").mkdir(parents=True, exist_ok=True)
-    job = _Job(str(root), preset, int(seed), scene_config, int(min_points), float(min_height_px), bool(write_images))
+    if beam_order not in BEAM_ORDERS:
+        raise ValueError(f"beam_order={beam_order!r}: choose from {BEAM_ORDERS}")
+    job = _Job(str(root), preset, int(seed), scene_config, int(min_points), float(min_height_px), bool(write_images),
+               beam_order)
 
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     workers = max(1, min(workers, max(num_frames, 1)))
@@ -194,7 +203,7 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
         "min_points": int(min_points), "min_height_px": float(min_height_px),
         "points_per_frame_mean": float(np.mean([r[1] for r in results])) if results else 0.0,
         "labels": dict(sorted(labels.items())), "train": len(train), "val": len(val),
-        "val_fraction": float(val_fraction), "write_images": bool(write_images),
+        "val_fraction": float(val_fraction), "write_images": bool(write_images), "beam_order": beam_order,
     }
     atomic_write_json(root / "synth_meta.json", summary)
     return summary

@@ -12,6 +12,14 @@ bounds from its nearest and farthest horizontal distance), so the work is the su
 parts' footprints, not rays x parts. All steps are numpy array operations (no Python loop over
 rays, pairs or parts).
 
+Point order: the returns are listed beam by beam from the highest beam down, each beam's in
+azimuth order (``beam_order="top_first"``), as KITTI's HDL-64E files list them (frame 000134 of
+``kitti_samples``: elevation +2 deg first, falling to -14 deg at the end). The order matters at
+test time: a voxelizer keeps the *first* points of a crowded voxel (spconv's ``PointToVoxel``,
+OpenPCDet's test pipeline, which shuffles only in training), so with the lowest beam first a
+crowded pillar kept the car's lower points (docs/data_fidelity.md). ``"bottom_first"`` is the
+order of the data written before 2026-12-22.
+
 Intensity model: ``albedo * (0.3 + 0.7 * |cos(incidence)|)`` plus Gaussian noise, clipped to
 [0, 1] (KITTI's reflectance column). Dropout: a return is lost with probability
 ``dropout + far_dropout * (range / max_range)^2 * (1 - albedo)`` (weak far returns vanish first).
@@ -149,8 +157,14 @@ def _slab(dirs: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return np.where(hit, tnear, np.float32(np.inf)), np.abs(cos)
 
 
-def cast(scene: Scene, sensor: SensorPreset, rng: np.random.Generator) -> Scan:
-    """Simulate one sweep of ``sensor`` over ``scene`` (see the module docstring)."""
+BEAM_ORDERS = ("top_first", "bottom_first")
+
+
+def cast(scene: Scene, sensor: SensorPreset, rng: np.random.Generator, beam_order: str = "top_first") -> Scan:
+    """Simulate one sweep of ``sensor`` over ``scene`` (see the module docstring). ``beam_order``
+    only orders the returns; the points and every random draw are the same for both."""
+    if beam_order not in BEAM_ORDERS:
+        raise ValueError(f"beam_order={beam_order!r}: choose from {BEAM_ORDERS}")
     grid = ray_grid(sensor)
     dirs = grid.directions_t                                         # (3, R) rows x, y, z
     n_rays, n_cols = dirs.shape[1], len(grid.azimuths)
@@ -203,7 +217,12 @@ def cast(scene: Scene, sensor: SensorPreset, rng: np.random.Generator) -> Scan:
         pts[:, k] = dirs[k, ids] * t_noisy
     pts[:, 3] = np.clip(albedo * (0.3 + 0.7 * cos_inc) + noise_i[keep] * np.float32(sensor.intensity_noise_std),
                         0.0, 1.0)
-    return Scan(pts, hit_idx[keep], ids, occ_toward, occ_blocked)
+    hit_kept = hit_idx[keep]
+    if beam_order == "top_first":               # ray ids are row-major with rows ascending in elevation
+        n_rows = n_rays // n_cols
+        order = np.argsort((n_rows - 1 - ids // n_cols) * n_cols + ids % n_cols, kind="stable")
+        pts, hit_kept, ids = pts[order], hit_kept[order], ids[order]
+    return Scan(pts, hit_kept, ids, occ_toward, occ_blocked)
 
 
 def _occlusion(ray: np.ndarray, obj: np.ndarray, t_geo: np.ndarray, best: np.ndarray, n_obj: int

@@ -9,5 +9,5 @@ set -e
 R=results/openpcdet_equivalence
 export OMP_NUM_THREADS=1        # as the committed run (one thread; it ran beside two trainings)
 python $R/compare_pv_rcnn_pp.py --openpcdet "$OPENPCDET" --neighbor-order first --out $R/pv_rcnn_pp_000134.json
-# The configs' default (keeps the nearest 1000 of a crowded cube), for comparison; not run on 2026-12-21:
-# python $R/compare_pv_rcnn_pp.py --openpcdet "$OPENPCDET" --neighbor-order nearest --out $R/pv_rcnn_pp_000134_nearest.json
+# The configs' default (keeps the nearest 1000 of a crowded cube), for comparison (README.md):
+python $R/compare_pv_rcnn_pp.py --openpcdet "$OPENPCDET" --neighbor-order nearest --out $R/pv_rcnn_pp_000134_nearest.json

@@ -14,6 +14,10 @@ generate:
   num_frames: 800
   sensor: hdl64_10hz
   seed: 0
+  # Each cloud's points beam by beam from the top beam down, as KITTI's files (bench.synth.raycast).
+  # Roots generated before 2026-12-22 are bottom_first (their generate.json lacks the key: an error
+  # naming it). A voxelizer keeps the first points of a crowded voxel at test time, so this matters.
+  beam_order: top_first
 velodyne_dir: velodyne
 num_features: 4
 # Keep only points inside the camera image (OpenPCDet KITTI FOV_POINTS_ONLY): labels exist only there.

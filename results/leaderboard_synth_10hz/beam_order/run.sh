@@ -1,0 +1,30 @@
+#!/bin/sh
+# The committed runs of this leaderboard re-scored on the same val frames listed top beam first
+# (KITTI's order; bench.synth since 2026-12-22) instead of bottom beam first (the order they were
+# trained and scored on). README.md here. From the repository root, in the project's venv.
+set -e
+R=results/leaderboard_synth_10hz
+ROOT=${ROOT:-data/synth_hdl64_10hz_n800_s0_top_first}
+# The default dataset's frames as the simulator now writes them (what dataset=synth generates).
+[ -d "$ROOT" ] || python -m bench.synth out_dir=$ROOT num_frames=800 sensor=hdl64_10hz seed=0 beam_order=top_first
+score() {   # run folder, checkpoint file (quoted for Hydra: run folder names hold '=' and ',')
+    OMP_NUM_THREADS=1 python -m bench.eval "checkpoint='$R/runs/$1/checkpoints/$2'" dataset_root=$ROOT \
+        "out_dir='$R/beam_order/evals/$1'" > /dev/null
+}
+# Queue order: the 20-epoch rows first, then the 5-epoch seeds (two queues side by side).
+(score "pointpillars_cpu_synth_hdl64_10hz_s0__eval.every=2,train.max_epochs=20,train.progress=false,train.until_plateau=true" epoch_020.pt
+ score "pillarbin_cpu_synth_hdl64_10hz_s0__eval.every=2,train.max_epochs=20,train.progress=false,train.until_plateau=true" epoch_020.pt
+ score "pointpillars_cpu_synth_hdl64_10hz_s0__eval.every=1,train.progress=False" epoch_005.pt
+ score "pointpillars_cpu_synth_hdl64_10hz_s2__eval.every=1,train.progress=false" epoch_005.pt
+ score "pillarbin_cpu_synth_hdl64_10hz_s1__eval.every=1,model.head.z_init=-1.0,train.progress=false" epoch_005.pt
+ score "second_lite_cpu_synth_hdl64_10hz_s0__eval.every=1,train.progress=False" epoch_005.pt
+ score "voxelnet_cpu_synth_hdl64_10hz_s0__eval.every=1,train.progress=False" epoch_005.pt) &
+(score "pointpillars_cpu_synth_hdl64_10hz_s1__eval.every=2,train.max_epochs=20,train.progress=false,train.until_plateau=true" epoch_020.pt
+ score "second_lite_cpu_synth_hdl64_10hz_s0__eval.every=2,train.max_epochs=20,train.progress=false,train.until_plateau=true" epoch_020.pt
+ score "pointpillars_cpu_synth_hdl64_10hz_s1__eval.every=1,train.progress=false" epoch_005.pt
+ score "pillarbin_cpu_synth_hdl64_10hz_s0__eval.every=1,model.head.z_init=-1.0,train.progress=false" epoch_005.pt
+ score "pillarbin_cpu_synth_hdl64_10hz_s2__eval.every=1,model.head.z_init=-1.0,train.progress=false" epoch_005.pt
+ score "second_lite_cpu_synth_hdl64_10hz_s1__eval.every=1,train.progress=false" epoch_005.pt
+ score "centerpoint_cpu_synth_hdl64_10hz_s0__eval.every=1,train.progress=False" epoch_005.pt) &
+wait
+python $R/beam_order/table.py
