@@ -82,3 +82,31 @@ def test_runtime_evaluation_refuses_an_unsupported_pair_before_loading(run: api.
         api.evaluate_checkpoint(run.run_dir, runtime="onnxruntime", precision="bf16")
     with pytest.raises(ValueError, match="valid choices are torch, onnxruntime, openvino"):
         api.evaluate_checkpoint(run.run_dir, runtime="tensorrt")
+
+
+def test_dataset_root_scores_the_val_split_of_another_root(run: api.Run, tmp_path: Path) -> None:
+    """``dataset_root=``: the same run scored on a copy of its root whose val clouds are emptied
+    predicts other boxes (the same ones for every frame: with score threshold 0 the untrained
+    head's output on an empty grid), so the copy, not the run's root, was read; the run's own
+    root through the same path reproduces its record; a missing folder is named."""
+    import shutil
+
+    root = Path(run.record["config"]["dataset"]["root"])
+    same = api.evaluate_checkpoint(run.run_dir, out_dir=tmp_path / "same", dataset_root=root)
+    assert same["dataset_root"] == str(root)
+    got, want = _numbers(same["ap"]), _numbers(run.record["ap"])
+    assert set(got) == set(want) and all(abs(got[k] - want[k]) < 1e-6 for k in got)
+
+    copy = tmp_path / "root_copy"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("gt_database"))
+    for fid in (copy / "ImageSets" / "val.txt").read_text().split():
+        (copy / "training" / "velodyne" / f"{fid}.bin").write_bytes(b"")
+    empty = api.evaluate_checkpoint(run.run_dir, out_dir=tmp_path / "empty", dataset_root=copy)
+    assert empty["dataset_root"] == str(copy) and empty["val_frames"] == same["val_frames"]
+    on_empty, on_same = _rows(tmp_path / "empty" / "predictions"), _rows(tmp_path / "same" / "predictions")
+    assert list(on_empty) == list(on_same) and len(on_empty) >= 3
+    first = next(iter(on_empty.values()))
+    assert all(rows.shape == first.shape and np.array_equal(rows, first) for rows in on_empty.values())
+    assert any(rows.shape != first.shape or not np.array_equal(rows, first) for rows in on_same.values())
+    with pytest.raises(FileNotFoundError, match="dataset_root=.*no_such_root"):
+        api.evaluate_checkpoint(run.run_dir, dataset_root=tmp_path / "no_such_root")

@@ -82,3 +82,12 @@ python -m bench.train model=second_lite_cpu seed=0 eval.every=2 train.until_plat
 sh $R/pillarbin_ablation.sh &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-21 night (after 47b1743: the simulator writes each cloud top beam first, as KITTI's
+# files; data/synth_hdl64_10hz_n800_s0 regenerated): the committed runs re-scored in that order
+# (beam_order/README.md), then a third 20-epoch PointPillars seed and a second 20-epoch SECOND-lite
+# seed on the regenerated root, side by side, one thread each (resume=true continues them).
+sh $R/beam_order/run.sh
+python -m bench.train model=pointpillars_cpu seed=2 $LONG resume=true &
+python -m bench.train model=second_lite_cpu seed=1 $LONG resume=true &
+wait
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
