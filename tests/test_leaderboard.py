@@ -102,3 +102,21 @@ def test_runs_recorded_before_a_neutral_key_group_with_later_ones():
     assert config_group_key(old["config"]) == config_group_key(new["config"]) != config_group_key(bf16["config"])
     groups = group_runs([old, new, bf16])
     assert sorted(len(g.runs) for g in groups) == [1, 2]
+
+
+def test_runs_on_data_in_another_point_order_are_another_row_and_say_so():
+    """Runs on a root listed top beam first (dataset.generate.beam_order, 2026-12-22) and on an
+    older root whose record has no order are not averaged together, and their labels differ."""
+    from fixtures.fixture_runs import completed
+
+    from bench.loop.leaderboard import group_runs
+
+    base = {"model": {"name": "pointpillars_cpu"}, "dataset": {"name": "synth", "generate": {"num_frames": 8}}}
+    old, top1, top2 = (completed("pointpillars_cpu", s, 50.0, 30.0) for s in (0, 1, 2))
+    old["config"] = base
+    for r in (top1, top2):
+        r["config"] = {**base, "dataset": {"name": "synth", "generate": {"num_frames": 8, "beam_order": "top_first"}}}
+    groups = group_runs([old, top1, top2])
+    assert sorted(len(g.runs) for g in groups) == [1, 2]
+    labels = {len(g.runs): g.label for g in groups}
+    assert labels[2].endswith("[top_first]") and "[" not in labels[1]

@@ -107,11 +107,22 @@ def _config_key(record: dict[str, Any]) -> str:
     return record.get("config_key") or record.get("run_name")
 
 
+def _label(record: dict[str, Any]) -> str:
+    """The record's group label, with the generated data's point order when its config names one
+    (``dataset.generate.beam_order``, recorded since 2026-12-22): the same label over data listed
+    top beam first and over the older bottom-first roots would be two rows that read alike."""
+    label = record.get("group") or record.get("model", "?")
+    config = record.get("config") if isinstance(record.get("config"), dict) else {}
+    generate = (config.get("dataset") or {}).get("generate") or {}
+    order = generate.get("beam_order") if isinstance(generate, dict) else None
+    return f"{label} [{order}]" if order else label
+
+
 def group_runs(records: Iterable[dict[str, Any]]) -> list[Group]:
     groups: dict[str, Group] = {}
     for r in records:
         key = _config_key(r)
-        groups.setdefault(key, Group(key, r.get("group") or r.get("model", "?"))).runs.append(r)
+        groups.setdefault(key, Group(key, _label(r))).runs.append(r)
     return sorted(groups.values(), key=lambda g: g.label)
 
 
