@@ -1,9 +1,13 @@
 """Evaluate a trained run's checkpoint with the val clouds' point order changed (file order, a
 fixed random permutation, reversed), or with another per-pillar point cap, to see what the
 test-time first-N-of-a-crowded-voxel rule costs."""
-import json, sys
+import json
+import sys
+
 import torch
+
 from bench import api
+
 torch.set_num_threads(1)
 ckpt, variant, out = sys.argv[1], sys.argv[2], sys.argv[3]
 loaded = api.load(ckpt)
