@@ -267,8 +267,9 @@ def load_sequence(root: str | Path) -> SequenceRoot:
     return SequenceRoot(root, meta["name"], ids, truth, meta)
 
 
-SEQUENCE_VERSION = 1
-"""Bumped whenever the simulation of a sequence changes, so stale caches are never reused."""
+SEQUENCE_VERSION = 2
+"""Bumped whenever the simulation of a sequence changes, so stale caches are never reused
+(2: each cloud listed top beam first, as KITTI's files; 1 listed it bottom beam first)."""
 
 
 def config_key(cfg: SequenceConfig, seed: int) -> str:
