@@ -27,7 +27,8 @@ def _env(**extra: str) -> dict[str, str]:
 
 
 def _common(data_dir: Path, results: Path) -> list[str]:
-    return ["train=smoke", "dataset=synth_tiny", f"data_dir={data_dir}", f"results_dir={results}", "threads=1",
+    return ["model=pointpillars_cpu", "train=smoke", "dataset=synth_tiny", f"data_dir={data_dir}",
+            f"results_dir={results}", "threads=1",
             "train.max_batches_per_epoch=2", "eval.bootstrap=0", "dist.timeout_s=60"]
 
 

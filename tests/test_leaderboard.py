@@ -120,3 +120,17 @@ def test_runs_on_data_in_another_point_order_are_another_row_and_say_so():
     assert sorted(len(g.runs) for g in groups) == [1, 2]
     labels = {len(g.runs): g.label for g in groups}
     assert labels[2].endswith("[top_first]") and "[" not in labels[1]
+
+
+def test_commands_name_the_commits_their_runs_recorded():
+    """A command that names no preset means its commit's defaults: the listing says which."""
+    from fixtures.fixture_runs import completed
+
+    from bench.loop.leaderboard import commands_of, group_runs
+
+    runs = [completed("pointpillars_cpu", s, 50.0, 30.0) for s in (0, 1)]
+    for r, commit, dirty in zip(runs, ("a" * 40, "b" * 40), (False, True)):
+        r["command"] = ["python", "-m", "bench.train", "model=pointpillars_cpu"]
+        r["git"] = {"commit": commit, "dirty": dirty}
+    (line,) = commands_of(lb.Leaderboard(groups=group_runs(runs), others=[], tables={}, long=pd.DataFrame()))
+    assert line == "python -m bench.train model=pointpillars_cpu   # at aaaaaaa, bbbbbbb (dirty)"

@@ -171,7 +171,7 @@ def _train(data_dir: Path, results: Path, name: str, *overrides: str) -> dict:
 
     from bench.loop.run import train_and_evaluate
 
-    small = ["train=smoke", "dataset=synth_tiny", f"data_dir={data_dir}", f"results_dir={results}", "threads=1",
+    small = ["model=pointpillars_cpu", "train=smoke", "dataset=synth_tiny", f"data_dir={data_dir}", f"results_dir={results}", "threads=1",
              "train.batch_size=1", "train.max_batches_per_epoch=1", "eval.max_frames=2", "eval.bev_frames=0",
              "eval.speed.iterations=1", f"run_name={name}"]
     GlobalHydra.instance().clear()

@@ -100,7 +100,7 @@ def test_setting_is_checked() -> None:
 def test_train_run_folder_holds_events_matching_metrics_json(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     results = tmp_path / "results"
-    proc = subprocess.run([sys.executable, "-m", "bench.train", "train=smoke", "dataset=synth_tiny",
+    proc = subprocess.run([sys.executable, "-m", "bench.train", "model=pointpillars_cpu", "train=smoke", "dataset=synth_tiny",
                            f"data_dir={tmp_path / 'data'}", f"results_dir={results}", "threads=1",
                            "eval.bootstrap=0"], cwd=tmp_path, env=env, capture_output=True, text=True,
                           timeout=600, check=False)

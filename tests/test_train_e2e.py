@@ -121,7 +121,7 @@ def test_missing_dataset_names_the_path_and_how_to_generate(tmp_path: Path) -> N
                            f"results_dir={results}", "train=smoke"], cwd=tmp_path, env=_env(), capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode != 0
-    rec = _record(results, "pointpillars_cpu_kitti_s0__train=smoke")
+    rec = _record(results, "second_lite_cpu_kitti_s0__train=smoke")  # the default model
     assert rec["status"] == "failed"
     assert str(tmp_path / "nowhere" / "kitti") in rec["error"]["message"]
     assert "python -m bench.synth" in rec["error"]["message"]

@@ -179,3 +179,18 @@ def test_run_name_suffix_of_a_long_override_fits_a_folder_name() -> None:
     deep = "dataset.paint.checkpoint=results/x/segmentation/runs/" + "seg_pillar_cpu_s0__eval.every=null," * 6 + "e.pt"
     a, b = run_suffix(deep + ",eval.every=1"), run_suffix(deep + ",eval.every=2")
     assert len(a) <= RUN_SUFFIX_MAX and a != b and a.startswith("__dataset.paint.checkpoint=results.x.")
+
+
+def test_main_job_defaults_are_the_benchmark_recipe_plus_one_epoch_and_the_speed_options() -> None:
+    """`python -m bench.train` = SECOND-lite with train=quickstart, which differs from the
+    leaderboard's train=cpu only in its name, one more epoch and the two step-time options."""
+    from bench import api
+
+    main, bench_recipe = api.compose("train", []), api.compose("train", ["train=cpu"])
+    assert main.model.name == "second_lite_cpu" and main.train.name == "quickstart"
+    q, c = dict(main.train), dict(bench_recipe.train)
+    changed = {k for k in q if q[k] != c[k]}
+    assert changed == {"name", "epochs", "speed"}
+    assert (q["epochs"], c["epochs"]) == (6, 5)
+    assert dict(q["speed"]) == {"bf16_stages": "auto", "channels_last": True, "batch_targets": False}
+    assert list(c["speed"]["bf16_stages"]) == [] and c["speed"]["channels_last"] is False

@@ -1,11 +1,15 @@
 # Primary config of `python -m bench.train` (see bench/train.py). Groups: model/, dataset/,
-# train/ (schedule presets: cpu = default, smoke = seconds), experiment/ (sweeps such as
-# pillarbin_ablation). Every run writes <results_dir>/runs/<run_name>/ and nothing elsewhere.
+# train/ (schedule presets: quickstart = the main job's default, cpu = the benchmark recipe the
+# leaderboard runs use, smoke = seconds), experiment/ (sweeps such as pillarbin_ablation).
+# The defaults are the main job: the detector and schedule that reach the most Car 3D AP within
+# 15 minutes on a 2-core CPU (results/main_job/README.md); pass model=... train=cpu for the
+# leaderboard's recipe (e.g. model=pointpillars_cpu train=cpu). Every run writes
+# <results_dir>/runs/<run_name>/ and nothing elsewhere.
 defaults:
   - _self_
-  - model: pointpillars_cpu
+  - model: second_lite_cpu
   - dataset: synth
-  - train: cpu
+  - train: quickstart
   - experiment: null
 
 seed: 0

@@ -548,13 +548,18 @@ def build(results_dir: Path, ap_set: str = "R40", metrics: Sequence[str] = ("3d"
 
 
 def commands_of(lb: Leaderboard) -> list[str]:
-    """The distinct training commands behind the rows (from each run's metrics.json)."""
-    seen: dict[str, None] = {}
+    """The distinct training commands behind the rows (from each run's metrics.json), each with
+    the commits its runs recorded: a command that names no preset means the defaults of its
+    commit (the main job's defaults changed on 2026-12-22, configs/train.yaml)."""
+    seen: dict[str, dict[str, None]] = {}
     for g in lb.groups:
         for r in g.runs:
             cmd = r.get("command")
-            seen.setdefault(" ".join(cmd) if cmd else "python -m bench.train " + " ".join(r.get("overrides", [])))
-    return list(seen)
+            key = " ".join(cmd) if cmd else "python -m bench.train " + " ".join(r.get("overrides", []))
+            git = r.get("git") or {}
+            commit = (git.get("commit") or "unknown")[:7] + (" (dirty)" if git.get("dirty") else "")
+            seen.setdefault(key, {})[commit] = None
+    return [f"{c}   # at {', '.join(commits)}" for c, commits in seen.items()]
 
 
 def render_markdown(lb: Leaderboard, title: str, command: str) -> str:

@@ -1,11 +1,11 @@
 # @package _global_
-# The default schedule, sized for a 2-core CPU: model=pointpillars_cpu on the default synthetic
-# set (600 train frames) takes 5 x 150 = 750 steps of batch 4; the main job
-# (`python -m bench.train`: generation, training, evaluation) took 8 min 07 s on a fresh clone
-# (results/main_job/quickstart_29b5d79.txt, 0.59 s a step at 2 threads). 8 epochs (28.9 / 73.0
-# Car 3D / BEV AP_R40 moderate against 20.9 / 67.2) took 15 min 58 s on an evening when the same
-# machine stepped at 0.76 s (results/main_job/quickstart_8ep_7cff52b.txt): over the 15 minutes
-# the main job must fit in, so the default stays 5 (results/main_job/schedule/README.md).
+# The benchmark recipe, sized for a 2-core CPU (train=cpu: the leaderboard's runs; the main job's
+# preset, train=quickstart, builds on it): on the default synthetic set (600 train frames) 5 x 150
+# = 750 steps of batch 4, fp32. Until 2026-12-22 it was also the main job's default with
+# model=pointpillars_cpu (8 min, 25.2 / 71.4 Car 3D / BEV AP_R40 moderate,
+# results/main_job/quickstart_071b7d2.txt; 8 epochs went over 15 minutes on a slow evening,
+# results/main_job/schedule/README.md). Commands recorded before then that name no train= preset
+# ran this one: add train=cpu to rerun them.
 # Longer: train.epochs=N, and on a CPU where bf16 pays train.speed.bf16_stages=auto.
 # AdamW + one-cycle as OpenPCDet's adam_onecycle (lr 0.003, wd 0.01, moms 0.95/0.85,
 # pct_start 0.4, div_factor 10), gradient norm clipped at 10. Weight decay on every parameter,
