@@ -422,7 +422,7 @@ def test_cli_wrong_type_fails_at_start(tmp_path: Path) -> None:
 
 def _train_args(data: Path, results: Path) -> list[str]:
     # train.progress=True as a sweep spells it in run_name (a multirun writes the parsed value)
-    return ["model=pointpillars_cpu", "train=smoke", "train.epochs=3", "dataset=synth_tiny", f"dataset.generate.num_frames={FRAMES}",
+    return ["train=smoke", "train.epochs=3", "dataset=synth_tiny", f"dataset.generate.num_frames={FRAMES}",
             f"data_dir={data}", f"results_dir={results}", "threads=1", "train.progress=True"]
 
 

@@ -1,6 +1,6 @@
 """Training step of the loop as issue 12 found it against the loop now, interleaved in one run.
 
-    python results/benchmarks/train_speed/before_after.py OUT.json [rounds] [steps]   # repo root
+    python results/benchmarks/train_speed/before_after.py OUT.json [rounds] [steps] [models]   # repo root
 
 For pointpillars_cpu, pillarbin_cpu and second_lite_cpu on the default synthetic set's train
 split (batch 4, GT sampling and augmentation, 2 torch threads), times forward + backward +
@@ -15,6 +15,11 @@ optimizer step of three variants of the same initial model, the order alternatin
 * ``now``: the loop's defaults today (PFN on real points, windowed anchor assignment, the
   sampler listing children once a second), fp32.
 * ``now_bf16``: ``now`` with ``train.speed.bf16_stages=[backbone]``.
+* ``now_bf16_cl``: ``now_bf16`` with channels-last 2D convolutions, the options of the main job's
+  ``train=quickstart`` where its ``auto`` picks bf16 (added 2026-12-22; records made before have
+  three variants).
+
+``models``: a comma-separated subset of the three (default all).
 
 Each variant's steps run inside its own ``PeakMemory``, as the loop keeps one open for the whole
 training phase. Writes OUT.json (per-round medians, within-round ratios to ``filed``).
@@ -60,6 +65,7 @@ VARIANTS = {  # name: (select the old paths, speed options, seconds between chil
     "filed": (True, SpeedOptions(batch_targets=False), 0.0),
     "now": (False, SpeedOptions(batch_targets=False), 1.0),
     "now_bf16": (False, SpeedOptions(bf16_stages=("backbone",), batch_targets=False), 1.0),
+    "now_bf16_cl": (False, SpeedOptions(bf16_stages=("backbone",), channels_last=True, batch_targets=False), 1.0),
 }
 
 
@@ -109,10 +115,10 @@ def bench_model(name: str, rounds: int, steps: int) -> dict:
     return out
 
 
-def main(out_path: str, rounds: int = 6, steps: int = 3) -> None:
+def main(out_path: str, rounds: int = 6, steps: int = 3, models: str = ",".join(MODELS)) -> None:
     torch.set_num_threads(2)
     t0 = time.time()
-    res = {m: bench_model(m, rounds, steps) for m in MODELS}
+    res = {m: bench_model(m, rounds, steps) for m in models.split(",")}
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), platform.processor())
     record = {"command": "python results/benchmarks/train_speed/before_after.py " + " ".join(sys.argv[1:]),
@@ -126,4 +132,4 @@ def main(out_path: str, rounds: int = 6, steps: int = 3) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], *(int(a) for a in sys.argv[2:4]))
+    main(sys.argv[1], *(int(a) for a in sys.argv[2:4]), *sys.argv[4:5])
