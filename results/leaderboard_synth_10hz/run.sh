@@ -91,3 +91,9 @@ python -m bench.train model=pointpillars_cpu seed=2 $LONG resume=true &
 python -m bench.train model=second_lite_cpu seed=1 $LONG resume=true &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-22 (from 01:41 UTC, at b73659b): the third 20-epoch SECOND-lite seed on the regenerated
+# root, one thread, alone but for the main-job runs (paused while they were timed). Commands that
+# name no train= preset ran train=cpu, the default until 66f8839: to rerun them after that
+# commit add train=cpu (the same config key; the run folder's name then carries train=cpu).
+python -m bench.train model=second_lite_cpu seed=2 $LONG resume=true
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
