@@ -194,3 +194,23 @@ def test_main_job_defaults_are_the_benchmark_recipe_plus_one_epoch_and_the_speed
     assert (q["epochs"], c["epochs"]) == (6, 5)
     assert dict(q["speed"]) == {"bf16_stages": "auto", "channels_last": True, "batch_targets": False}
     assert list(c["speed"]["bf16_stages"]) == [] and c["speed"]["channels_last"] is False
+
+
+def test_a_committed_command_with_train_cpu_gives_its_runs_config_key() -> None:
+    """Commands recorded before the main job's defaults changed name no train= preset; with
+    train=cpu added they must compose to the config key their committed run recorded (so reruns
+    average with it on the leaderboard, results/leaderboard_synth_10hz/README.md)."""
+    from omegaconf import OmegaConf
+
+    from bench import api
+    from bench.loop.config import config_group_key
+
+    run = REPO / "results" / "leaderboard_synth_10hz" / "runs" / (
+        "pointpillars_cpu_synth_hdl64_10hz_s2__eval.every=2,train.max_epochs=20,train.progress=false,"
+        "train.until_plateau=true")
+    rec = json.loads((run / "metrics.json").read_text())
+    assert not any(o.startswith("train=") for o in rec["overrides"])
+    key = lambda *extra: config_group_key(OmegaConf.to_container(  # noqa: E731
+        api.compose("train", [*rec["overrides"], *extra]), resolve=True))
+    assert key("train=cpu") == rec["config_key"]
+    assert key() != rec["config_key"]   # today's default preset is another recipe
