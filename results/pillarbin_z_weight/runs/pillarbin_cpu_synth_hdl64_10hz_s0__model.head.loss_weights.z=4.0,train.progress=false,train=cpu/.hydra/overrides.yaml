@@ -1,0 +1,7 @@
+- model=pillarbin_cpu
+- train=cpu
+- seed=0
+- threads=1
+- train.progress=false
+- results_dir=results/pillarbin_z_weight
+- model.head.loss_weights.z=4.0

@@ -1,0 +1,6 @@
+- model=pillarbin_cpu
+- train=cpu
+- seed=0
+- threads=1
+- train.progress=false
+- results_dir=results/pillarbin_z_weight
