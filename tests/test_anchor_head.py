@@ -186,6 +186,30 @@ def test_loss_keys_and_gradients():
     assert feats.grad.abs().sum() > 0 and head.conv_dir_cls.weight.grad.abs().sum() > 0
 
 
+def test_box_and_direction_losses_on_positives_equal_the_dense_losses():
+    """The head computes its box and direction losses on the positive anchors only: same values and
+    the same gradients as OpenPCDet's sum over every anchor with weight 0 off the positives (a
+    frame without boxes included)."""
+    head = make_head().double()
+    gen = torch.Generator().manual_seed(7)
+    boxes, labels = random_boxes(6, gen)
+    boxes, frames, labs = boxes.double(), [boxes.double(), boxes[:0].double()], [labels, labels[:0]]
+    feats = torch.randn(2, 8, GRID.height, GRID.width, dtype=torch.float64, generator=gen)
+    out = head(feats)
+    got = head.loss(out, frames, labs)
+    assert got["num_pos"] > 0
+    head.dense_box_loss = True      # every anchor, weight 0 off the positives (OpenPCDet's form)
+    ref = head.loss(out, frames, labs)
+    for k in ("loss_cls", "loss_loc", "loss_dir"):
+        torch.testing.assert_close(got[k], ref[k], rtol=1e-12, atol=0)
+    params = [head.conv_box.weight, head.conv_box.bias, head.conv_dir_cls.weight, head.conv_dir_cls.bias]
+    g_got = torch.autograd.grad(got["loss"], params, retain_graph=True)
+    g_ref = torch.autograd.grad(ref["loss"], params)
+    for a, b in zip(g_got, g_ref):
+        assert b.abs().max() > 0
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-14)
+
+
 def test_perfect_regression_has_zero_loc_loss():
     head = make_head()
     gen = torch.Generator().manual_seed(5)

@@ -145,6 +145,7 @@ class AnchorHead(DenseHead):
         return cls, box, dir_map
 
     batch_targets: bool = False  # True: the whole batch in one dense pass (train.speed.batch_targets; slower)
+    dense_box_loss: bool = False  # True: box and direction losses over every anchor (the code until 2026-12-23; slower)
 
     @torch.no_grad()
     def assign_targets(self, gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor],
@@ -185,15 +186,30 @@ class AnchorHead(DenseHead):
         one_hot = F.one_hot(labels.clamp(min=0), self.num_class + 1)[..., 1:].to(cls.dtype)
         loss_cls = (sigmoid_focal_loss(cls, one_hot, self.focal_alpha, self.focal_gamma)
                     * cls_w[..., None]).sum() / B * self.cls_weight
-        box_sin, tgt_sin = add_sin_difference(box, reg_targets)
-        loss_loc = weighted_smooth_l1(box_sin, tgt_sin, reg_w, self.code_weights, self.beta).sum() / B * self.loc_weight
-        loss_dir = cls.new_zeros(())
-        if dir_logits is not None:
-            gt_yaw = reg_targets[..., 6] + self.anchors[None, :, 6]
-            dir_t = direction_target(gt_yaw, self.dir_offset, self.num_dir_bins)
-            loss_dir = weighted_cross_entropy(dir_logits, dir_t, reg_w).sum() / B * self.dir_weight
+        loss_loc, loss_dir = self._box_and_dir_losses(box, dir_logits, reg_targets, reg_w, pos)
         return {"loss": loss_cls + loss_loc + loss_dir, "loss_cls": loss_cls, "loss_loc": loss_loc,
                 "loss_dir": loss_dir, "num_pos": pos.sum().to(cls.dtype).detach() / B}
+
+    def _box_and_dir_losses(self, box: Tensor, dir_logits: Tensor | None, reg_targets: Tensor, reg_w: Tensor,
+                            pos: Tensor) -> tuple[Tensor, Tensor]:
+        """Smooth-L1 box loss and direction loss of a batch: box, reg_targets (B, N, code_size),
+        dir_logits (B, N, bins), reg_w (B, N) (0 off the positives), pos (B, N) bool."""
+        B = box.shape[0]
+        if self.dense_box_loss:
+            frame, anchor = slice(None), slice(None)
+            w, tgt, anchor_yaw = reg_w, reg_targets, self.anchors[None, :, 6]
+        else:
+            # reg_w is 0 off the positive anchors (as in OpenPCDet), so computing on those rows
+            # alone gives the same loss and gradients at ~1/1000 of the elements (a few hundred
+            # of SECOND-lite's 4 x 52,800).
+            frame, anchor = pos.nonzero(as_tuple=True)
+            w, tgt, anchor_yaw = reg_w[frame, anchor], reg_targets[frame, anchor], self.anchors[anchor, 6]
+        box_sin, tgt_sin = add_sin_difference(box[frame, anchor], tgt)
+        loss_loc = weighted_smooth_l1(box_sin, tgt_sin, w, self.code_weights, self.beta).sum() / B * self.loc_weight
+        if dir_logits is None:
+            return loss_loc, box.new_zeros(())
+        dir_t = direction_target(tgt[..., 6] + anchor_yaw, self.dir_offset, self.num_dir_bins)
+        return loss_loc, weighted_cross_entropy(dir_logits[frame, anchor], dir_t, w).sum() / B * self.dir_weight
 
     @torch.no_grad()
     def decode(self, output: AnchorHeadOutput, top_k: int) -> list[Detections]:

@@ -8,7 +8,9 @@ optimizer step of three variants of the same initial model, the order alternatin
 
 * ``filed``: the loop when issue 12 was filed (2026-12-16): the dense PFN (every padding row
   through the linear layer and BatchNorm), the dense per-class anchor assignment
-  (``assign_targets`` with the nearest-BEV IoU over all anchors of a class), and the memory
+  (``assign_targets`` with the nearest-BEV IoU over all anchors of a class), the anchor head's box
+  and direction losses over every anchor (``AnchorHead.dense_box_loss``; since 2026-12-23 the
+  head computes them on the positive anchors only), and the memory
   sampler listing the child processes at every 10 ms sample (``PeakMemory(children_every_s=0)``,
   results/benchmarks/memory_sampler/). The dense paths are still the library's own
   (``PillarEncoder``'s multi-layer path, ``assign_targets``); this script only selects them.
@@ -52,13 +54,16 @@ CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 
 
 def as_filed(model: torch.nn.Module) -> None:
-    """Select the dense PFN and the dense per-class anchor assignment (the code of 2026-12-16)."""
+    """Select the dense PFN, the dense per-class anchor assignment and the anchor head's box and
+    direction losses over every anchor (the code of 2026-12-16)."""
     if hasattr(model.encoder, "_sparse_ok"):
         model.encoder._sparse_ok = lambda: False
     if hasattr(model.head, "iou_fn"):
         # AnchorHead takes the windowed path only for nearest_bev_iou itself; the same function
         # under another name goes through assign_targets, the dense per-class assignment.
         model.head.iou_fn = functools.partial(nearest_bev_iou)
+    if hasattr(model.head, "dense_box_loss"):
+        model.head.dense_box_loss = True   # box and direction losses over every anchor (until 2026-12-23)
 
 
 VARIANTS = {  # name: (select the old paths, speed options, seconds between child listings)
