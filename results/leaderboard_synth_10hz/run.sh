@@ -97,3 +97,11 @@ python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
 # commit add train=cpu (the same config key; the run folder's name then carries train=cpu).
 python -m bench.train model=second_lite_cpu seed=2 $LONG resume=true
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-23 (from 22:51 UTC, at 1be77b5): PointPillars seeds 0 and 1 of the 20-epoch recipe on
+# the top-first root, side by side, one thread each (paused for a few minutes at a time while the
+# training-speed benchmark ran). train=cpu is added (the default preset changed in 66f8839): the
+# same config key as seed 2's run above, a folder name of its own.
+python -m bench.train model=pointpillars_cpu seed=0 train=cpu $LONG resume=true &
+python -m bench.train model=pointpillars_cpu seed=1 train=cpu $LONG resume=true &
+wait
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
