@@ -1,0 +1,9 @@
+- model=pillarbin_cpu
+- train=cpu
+- eval.every=1
+- threads=1
+- train.progress=False
+- results_dir=results/pillarbin_ablation_top_first
+- resume=True
+- seed=2
+- model.head.search_range=1.0
