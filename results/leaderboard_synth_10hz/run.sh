@@ -105,3 +105,7 @@ python -m bench.train model=pointpillars_cpu seed=0 train=cpu $LONG resume=true 
 python -m bench.train model=pointpillars_cpu seed=1 train=cpu $LONG resume=true &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-24 (00:04 UTC, at 07dbbec): SECOND-lite seed 0 of the 20-epoch recipe on the top-first
+# root, run as the last line of results/pillarbin_ablation_top_first/run.sh's second queue:
+python -m bench.train model=second_lite_cpu seed=0 train=cpu $LONG resume=true
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
