@@ -1,8 +1,8 @@
 seed: 1
 device: cpu
 threads: null
-data_dir: /tmp/pose_d1
-results_dir: /tmp/pose10
+data_dir: /tmp/pose_d_1223
+results_dir: /tmp/pose_1223
 out_dir: results/pose_study/seed1
 models:
 - pointpillars_cpu
@@ -62,12 +62,14 @@ pose:
 plots: true
 dataset:
   name: ugv_leader
-  root: ${data_dir}/ugv_leader_n${.generate.num_frames}_s${.generate.seed}
+  root: ${.cache_root}
+  cache_root: ${data_dir}/ugv_leader_n${.generate.num_frames}_s${.generate.seed}
   generate:
+    _target_: bench.pose.sequences.generate_training_set
     num_frames: 300
     sensor: ugv32
     seed: 0
-    _target_: bench.pose.sequences.generate_training_set
+    beam_order: top_first
     val_fraction: 0.25
   velodyne_dir: velodyne
   num_features: 4

@@ -113,13 +113,13 @@ hydra:
     - hydra.mode=RUN
     task:
     - seed=1
-    - results_dir=/tmp/pose10
-    - data_dir=/tmp/pose_d1
+    - results_dir=/tmp/pose_1223
+    - data_dir=/tmp/pose_d_1223
     - out_dir=results/pose_study/seed1
   job:
     name: pose_study
     chdir: false
-    override_dirname: data_dir=/tmp/pose_d1,out_dir=results/pose_study/seed1,results_dir=/tmp/pose10,seed=1
+    override_dirname: data_dir=/tmp/pose_d_1223,out_dir=results/pose_study/seed1,results_dir=/tmp/pose_1223,seed=1
     id: ???
     num: ???
     config_name: pose_study
@@ -138,7 +138,7 @@ hydra:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/configs
+    - path: /work/main/bench/configs
       schema: file
       provider: main
     - path: ''

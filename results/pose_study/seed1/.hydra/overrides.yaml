@@ -1,4 +1,4 @@
 - seed=1
-- results_dir=/tmp/pose10
-- data_dir=/tmp/pose_d1
+- results_dir=/tmp/pose_1223
+- data_dir=/tmp/pose_d_1223
 - out_dir=results/pose_study/seed1
