@@ -109,3 +109,7 @@ python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
 # root, run as the last line of results/pillarbin_ablation_top_first/run.sh's second queue:
 python -m bench.train model=second_lite_cpu seed=0 train=cpu $LONG resume=true
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-24 (00:58 UTC, at 9d5e7cc): Pillar-Bin seed 0 of the 20-epoch recipe on the top-first
+# root, one thread, beside a test suite.
+python -m bench.train model=pillarbin_cpu seed=0 train=cpu $LONG resume=true
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
