@@ -141,36 +141,44 @@ def broadcast_flag(flag: bool, ctx: DistContext) -> bool:
     return bool(t.item())
 
 
-class _SumOverRanks(torch.autograd.Function):
-    """All-reduce (sum) of a tensor over the default group, differentiable: every rank's output
-    depends on every rank's input, so the gradient of the input is the sum over ranks of the
-    output gradients, i.e. the same all-reduce again.
+class _GatherOverRanks(torch.autograd.Function):
+    """``(world, *x.shape)``: every rank's ``x`` stacked in rank order, differentiable. Every
+    rank's output depends on every rank's input, so the gradient of this rank's ``x`` is the sum
+    over ranks of the output gradients' row of this rank: one all-reduce, then that row.
 
-    Written here instead of ``torch.distributed.nn.functional.all_reduce`` (deprecated in torch
-    2.x): with that one, one of two gloo workers aborted at exit ("terminate called without an
+    Written here instead of ``torch.distributed.nn.functional`` (deprecated in torch 2.x): with
+    its ``all_reduce``, one of two gloo workers aborted at exit ("terminate called without an
     active exception") in 4 of 30 runs of ``pytest tests/test_distributed_syncbn.py`` here
-    (torch 2.13, CPU); with this one, in none of 30 (``results/flaky_tests/``).
+    (torch 2.13, CPU); with the hand-written all-reduce function this one replaced (2026-12-24),
+    in none of 30 (``results/flaky_tests/``).
     """
 
     @staticmethod
     def forward(ctx: Any, x: Tensor) -> Tensor:
-        x = x.clone(memory_format=torch.contiguous_format)
-        dist.all_reduce(x)
-        return x
+        x = x.contiguous()
+        out = [torch.empty_like(x) for _ in range(dist.get_world_size())]
+        dist.all_gather(out, x)
+        ctx.rank = dist.get_rank()
+        return torch.stack(out)
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> Tensor:
         grad = grad.clone(memory_format=torch.contiguous_format)
         dist.all_reduce(grad)
-        return grad
+        return grad[ctx.rank]
 
 
 class CpuSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
     """BatchNorm whose training statistics are taken over the whole global batch, on any device.
 
-    Per-channel sums, then sums of squares about the global mean, are all-reduced through the
-    differentiable :class:`_SumOverRanks`, so gradients flow through the global statistics exactly
-    as they would through one process holding the whole batch.
+    Each rank's per-channel mean and centred sum of squares (and its count) are gathered through
+    the differentiable :class:`_GatherOverRanks` and combined exactly (Chan et al.'s pairwise
+    update), so gradients flow through the global statistics as they would through one process
+    holding the whole batch. One collective forward and one backward a layer, as torch's CUDA
+    ``SyncBatchNorm`` (``torch/nn/modules/_functions.py``: an all-gather of mean, invstd and
+    count forward, an all-reduce backward); until 2026-12-24 it took two of each (a global mean,
+    then the centred squares about it), and on CPU the collectives' latency, not their size, is
+    what they cost (``results/benchmarks/train_speed/ddp_ranks.py``).
     """
 
     def _check_input_dim(self, input: Tensor) -> None:
@@ -183,15 +191,19 @@ class CpuSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
         dims = [0] + list(range(2, x.dim()))
         c = x.shape[1]
         shape = [1, c] + [1] * (x.dim() - 2)
-        # Two passes over the global batch (mean, then centred squares) rather than one pass of
-        # sum and sum of squares: E[x^2] - E[x]^2 cancels catastrophically in float32 when a
-        # channel's mean is large against its spread (e.g. raw point coordinates in a PFN).
-        count = torch.tensor([x.numel() / c], dtype=x.dtype, device=x.device)
-        stats = _SumOverRanks.apply(torch.cat([x.sum(dims), count]))
-        n = stats[-1]
-        mean = stats[:c] / n
+        # Centred sums per rank, combined by Chan's update, rather than global sums of x and x^2:
+        # E[x^2] - E[x]^2 cancels catastrophically in float32 when a channel's mean is large
+        # against its spread (e.g. raw point coordinates in a PFN).
+        n_local = x.numel() / c
+        local_mean = x.sum(dims) / max(n_local, 1.0)
+        local_m2 = (x - local_mean.view(shape)).square().sum(dims)
+        count = torch.tensor([n_local], dtype=x.dtype, device=x.device)
+        stats = _GatherOverRanks.apply(torch.cat([local_mean, local_m2, count]))   # (world, 2c + 1)
+        ns = stats[:, 2 * c:]
+        n = ns.sum()
+        mean = (ns * stats[:, :c]).sum(0) / n
+        var = (stats[:, c:2 * c] + ns * (stats[:, :c] - mean).square()).sum(0) / n
         centred = x - mean.view(shape)
-        var = _SumOverRanks.apply((centred * centred).sum(dims)) / n
         if self.track_running_stats:
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)

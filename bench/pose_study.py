@@ -68,7 +68,8 @@ def study_config(cfg: DictConfig) -> StudyConfig:
     check_tau(p.tau)
     ex = ExtractConfig(tau=float(p.tau), vehicle_class=str(p.vehicle_class),
                        prior_local_xy=tuple(float(v) for v in p.prior_local_xy),
-                       acquire_radius_m=float(p.acquire_radius_m))
+                       acquire_radius_m=float(p.acquire_radius_m),
+                       tau_track=None if p.get("tau_track") is None else float(p.tau_track))
     flt = FilterConfig(**OmegaConf.to_container(p.filter, resolve=True))
     r = p.relock
     return StudyConfig(extract=ex, filter=flt, gating_taus=tuple(float(t) for t in p.gating_taus),

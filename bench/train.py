@@ -1,9 +1,10 @@
 """``python -m bench.train``: train a detector, evaluate it on the val split, record the run.
 
 A thin wrapper over :func:`bench.loop.run.train_and_evaluate` (what :func:`bench.api.train`
-runs too). With no arguments it trains ``model=pointpillars_cpu`` on the embedded synthetic
-dataset (``dataset=synth``, generated on first use) with the CPU schedule (``train=cpu``),
-evaluates, writes ``results/runs/<run_name>/`` and prints the run's leaderboard row. Examples::
+runs too). With no arguments it runs the main job: ``model=second_lite_cpu`` on the embedded
+synthetic dataset (``dataset=synth``, generated on first use) with the main job's schedule
+(``train=quickstart``, ``configs/train.yaml``), evaluates, writes ``results/runs/<run_name>/``
+and prints the run's leaderboard row. Examples::
 
     python -m bench.train                                   # the default main job
     python -m bench.train train=smoke dataset=synth_tiny    # a seconds-long smoke run

@@ -94,3 +94,26 @@ def test_nothing_ahead_means_no_lock():
 def test_vehicle_class_must_exist():
     with pytest.raises(ValueError, match="Truck"):
         LeaderTracker(CLASSES, ExtractConfig(vehicle_class="Truck"))
+
+
+def test_tau_track_keeps_a_weak_in_gate_leader_but_does_not_start_a_track_with_it():
+    """Hysteresis: 0.45 does not start a track at tau=0.5, but continues one at tau_track=0.4;
+    without tau_track the same box is dropped and the track coasts."""
+    ego = np.zeros(3)
+    strong = _det([[8.0, 0.0, 0, 3.5, 1.6, 1.5, 0.0]], [0.8])
+    weak = _det([[8.3, 0.0, 0, 3.5, 1.6, 1.5, 0.0]], [0.45])
+    fresh = LeaderTracker(CLASSES, ExtractConfig(tau=0.5, tau_track=0.4))
+    assert fresh.step(weak, ego, 0).status == "none"          # 0.45 < tau: no track from it
+    for tau_track, status in ((0.4, "locked"), (None, "coasting")):
+        tracker = LeaderTracker(CLASSES, ExtractConfig(tau=0.5, tau_track=tau_track))
+        assert tracker.step(strong, ego, 0).status == "locked"
+        res = tracker.step(weak, ego, 1)
+        assert res.status == status
+        assert (res.det_index == 0) == (tau_track is not None)
+
+
+def test_tau_track_above_tau_fails():
+    with pytest.raises(ValueError, match="tau_track=0.6 is above tau=0.5"):
+        ExtractConfig(tau=0.5, tau_track=0.6)
+    with pytest.raises(ValueError, match="tau"):
+        ExtractConfig(tau=0.5, tau_track=-1.0)

@@ -38,7 +38,8 @@ sequences:
   config: {}              # other bench.pose.sequences.SequenceConfig fields, e.g. {gap_max_m: 20}
 
 pose:
-  tau: 0.5
+  tau: 0.5                # confidence a Car box needs to start a track (the paper's confidence gate)
+  tau_track: 0.4          # ... and to continue one, inside its gate (null = tau; bench/pose/extract.py)
   vehicle_class: Car
   prior_local_xy: [8.0, 0.0]
   acquire_radius_m: 6.0

@@ -3,7 +3,8 @@
 Per frame (LiDAR frame of the follower = its body frame, x forward, y left):
 
 1. reject a detector output with non-finite boxes or scores (``ValueError`` naming the frame);
-2. keep the vehicle-class detections whose confidence is at least ``tau``;
+2. keep the vehicle-class detections whose confidence is at least ``tau`` (``tau_track``, if set,
+   once a track exists: a hysteresis, below);
 3. compose their centres with the follower's ego pose (IMU/GNSS) into the world frame;
 4. associate: the candidate nearest (Mahalanobis) the filter's predicted leader position inside
    its gate (:meth:`LeaderFilter.position_gate`); before the first lock, the candidate nearest the prior
@@ -14,6 +15,15 @@ Per frame (LiDAR frame of the follower = its body frame, x forward, y left):
    then moves backwards along its heading (:meth:`LeaderFilter._resolve_direction`);
 6. update the CTRV/CV filter with the global pose; report the filtered global pose and the same
    pose expressed in the follower's frame through its estimated ego pose.
+
+Why a lower ``tau_track`` for an existing track: a box inside the track's gate is already
+likely to be the leader, so it needs less confidence than one that starts a track. With one
+threshold for both, a detector whose scores on a far leader sit around ``tau`` (PointPillars on
+the pose study's sequences at 17-19 m: median 0.45-0.51, its 0.4-0.5 bin 98 % correct) drops
+in-gate leader boxes frame after frame, loses the track, and the widened gate of a lost track
+takes a parked car scoring above ``tau`` instead (``results/pose_study/README.md``, 2026-12-24).
+Two thresholds, high to start and low to continue, as multi-object trackers use (e.g.
+ByteTrack's second association of low-score boxes).
 """
 from __future__ import annotations
 
@@ -33,9 +43,17 @@ class ExtractConfig:
     vehicle_class: str = "Car"
     prior_local_xy: tuple[float, float] = (8.0, 0.0)
     acquire_radius_m: float = 6.0
+    tau_track: float | None = None   # the gate once a track exists (None: tau); at most tau
 
     def __post_init__(self) -> None:
         check_tau(self.tau)
+        if self.tau_track is not None and check_tau(self.tau_track) > self.tau:
+            raise ValueError(f"tau_track={self.tau_track} is above tau={self.tau}: the gate for continuing a "
+                             f"track must not be stricter than the one for starting it")
+
+    def gate(self, tracking: bool) -> float:
+        """The confidence a detection needs: ``tau_track`` while a track exists, else ``tau``."""
+        return self.tau if self.tau_track is None or not tracking else self.tau_track
 
 
 def check_tau(tau: float) -> float:
@@ -115,7 +133,8 @@ class LeaderTracker:
         self.filter.predict(self.dt)
         boxes = det.boxes.detach().cpu().double().numpy()
         scores = det.scores.detach().cpu().double().numpy()
-        keep = np.flatnonzero((det.labels.detach().cpu().numpy() == self.label) & (scores >= self.cfg.tau))
+        tau = self.cfg.gate(self.filter.initialised)
+        keep = np.flatnonzero((det.labels.detach().cpu().numpy() == self.label) & (scores >= tau))
         nan3 = np.full(3, np.nan)
         meas, meas_local, score, index = nan3, nan3, float("nan"), -1
         if keep.size:

@@ -1,0 +1,6 @@
+- seed=0
+- threads=1
+- dist.sync_bn=false
+- train.speed.bf16_stages=[backbone]
+- train.progress=false
+- results_dir=results/main_job/ddp_ranks
