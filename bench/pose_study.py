@@ -17,7 +17,7 @@ extraction -> CTRV filter -> controller over every frame; write
 pose_metrics.json: {"schema": "pose_metrics/1", "status": "completed" | "failed", "error",
 "model", "seed", "device", "checkpoint", "git_commit", "config" (resolved pose study config),
 "paths": {"straight": PATH_METRICS, "curved": PATH_METRICS}} where PATH_METRICS is
-:func:`bench.pose.run.run_sequence`'s dict: sequence, tau, tracking, error {local, global,
+:func:`bench.pose.run.run_sequence`'s dict: sequence, tau, tau_track, tracking, error {local, global,
 raw_local}, jitter {local, raw_local}, calibration, relock, latency, gating.
 
 Examples::
@@ -206,7 +206,8 @@ def write_readme(out_dir: Path, cfg: DictConfig, records: list[dict[str, Any]], 
     tables = pose_tables(Path(to_absolute_path(str(cfg.results_dir))))
     lines = ["# Pose study results", "", "Made by (from the repository root):", "", "```", command, "```", "",
              f"Seeds: detector/training seed {cfg.seed}, sequence seed {cfg.sequences.seed}; "
-             f"{cfg.sequences.num_frames} frames per path at 10 Hz; tau = {cfg.pose.tau}; "
+             f"{cfg.sequences.num_frames} frames per path at 10 Hz; tau = {cfg.pose.tau} "
+             f"(to continue a track: {cfg.pose.get('tau_track') or cfg.pose.tau}); "
              f"filter {cfg.pose.filter.model}; device {records[0]['device'] if records else '?'}; "
              f"wall time {seconds / 60:.1f} min.", ""]
     for r in records:

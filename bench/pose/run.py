@@ -157,6 +157,7 @@ def _metrics(seq: SequenceRoot, trace: Trace, dets: list[Detections], cal_scores
                      "occlusion_spans": [list(s) for s in tr.occlusion_spans],
                      "ego_error": seq.meta.get("ego_error"), "root": str(seq.root)},
         "tau": cfg.extract.tau,
+        "tau_track": cfg.extract.gate(tracking=True),
         "tracking": {"locked_frames": int(locked.sum()), "visible_frames": int(visible.sum()),
                      "detected_frames": int(np.isfinite(trace.meas_local[:, 0]).sum()),
                      "lock_rate_visible": float(locked[visible].mean()) if visible.any() else None,

@@ -27,6 +27,7 @@ sequences:
   config: {}
 pose:
   tau: 0.5
+  tau_track: 0.4
   vehicle_class: Car
   prior_local_xy:
   - 8.0

@@ -1,6 +1,6 @@
 seed: 1
 device: cpu
-threads: null
+threads: 1
 data_dir: /tmp/pose_d_1223
 results_dir: /tmp/pose_1223
 out_dir: results/pose_study/seed1
@@ -27,6 +27,7 @@ sequences:
   config: {}
 pose:
   tau: 0.5
+  tau_track: 0.4
   vehicle_class: Car
   prior_local_xy:
   - 8.0

@@ -116,10 +116,11 @@ hydra:
     - results_dir=/tmp/pose_1223
     - data_dir=/tmp/pose_d_1223
     - out_dir=results/pose_study/seed1
+    - threads=1
   job:
     name: pose_study
     chdir: false
-    override_dirname: data_dir=/tmp/pose_d_1223,out_dir=results/pose_study/seed1,results_dir=/tmp/pose_1223,seed=1
+    override_dirname: data_dir=/tmp/pose_d_1223,out_dir=results/pose_study/seed1,results_dir=/tmp/pose_1223,seed=1,threads=1
     id: ???
     num: ???
     config_name: pose_study

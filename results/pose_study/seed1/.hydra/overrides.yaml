@@ -2,3 +2,4 @@
 - results_dir=/tmp/pose_1223
 - data_dir=/tmp/pose_d_1223
 - out_dir=results/pose_study/seed1
+- threads=1
