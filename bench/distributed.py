@@ -150,7 +150,7 @@ class _GatherOverRanks(torch.autograd.Function):
     its ``all_reduce``, one of two gloo workers aborted at exit ("terminate called without an
     active exception") in 4 of 30 runs of ``pytest tests/test_distributed_syncbn.py`` here
     (torch 2.13, CPU); with the hand-written all-reduce function this one replaced (2026-12-24),
-    in none of 30 (``results/flaky_tests/``).
+    in none of 30, and with this one in none of 30 (``results/flaky_tests/``).
     """
 
     @staticmethod
