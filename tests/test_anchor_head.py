@@ -263,3 +263,23 @@ def test_head_alone_learns_boxes_from_a_bev_raster():
         same = labels[:, None] == det.labels[None, :]
         best = torch.where(same, iou, torch.zeros_like(iou)).max(1).values
         assert torch.all(best > 0.7), best
+
+
+def test_channels_last_input_gives_the_convolutions_maps_losses_and_gradients():
+    """On channels-last features the head computes its three 1x1 convolutions as one GEMM over
+    the channels: the same maps, loss and gradients (float64) as the convolutions on NCHW."""
+    head = make_head().double()
+    gen = torch.Generator().manual_seed(11)
+    boxes, labels = random_boxes(5, gen)
+    frames, labs = [boxes.double(), boxes[:0].double()], [labels, labels[:0]]
+    feats = torch.randn(2, 8, GRID.height, GRID.width, dtype=torch.float64, generator=gen)
+    nhwc = feats.contiguous(memory_format=torch.channels_last)
+    ref, got = head(feats), head(nhwc)
+    assert not got.cls.is_contiguous() and got.cls.shape == ref.cls.shape   # the GEMM path ran
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    params = [p for p in head.parameters() if p.requires_grad]
+    g_ref = torch.autograd.grad(head.loss(ref, frames, labs)["loss"], params)
+    g_got = torch.autograd.grad(head.loss(got, frames, labs)["loss"], params)
+    for a, b in zip(g_got, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

@@ -124,8 +124,24 @@ class AnchorHead(DenseHead):
     def forward(self, features: Tensor) -> AnchorHeadOutput:
         """(B, C_in, H, W) BEV features -> raw maps (see :class:`AnchorHeadOutput`)."""
         self.check_grid(features)
+        if features.device.type == "cpu" and features.is_contiguous(memory_format=torch.channels_last) \
+                and not features.is_contiguous():
+            return self._forward_channels_last(features)
         dir_map = self.conv_dir_cls(features) if self.conv_dir_cls is not None else None
         return AnchorHeadOutput(self.conv_cls(features), self.conv_box(features), dir_map)
+
+    def _forward_channels_last(self, features: Tensor) -> AnchorHeadOutput:
+        """The three 1x1 convolutions as one GEMM over the channels of an NHWC tensor, the same
+        maps (as NCHW views of NHWC storage). Why: for a 1x1 convolution on one thread with a
+        batch under 16, ATen takes its THNN kernel (``use_mkldnn`` in ``Convolution.cpp``), which
+        on channels-last input costs SECOND-lite's rank step about a tenth of its time; a DDP rank
+        of one thread is that case (``results/benchmarks/train_speed.md``, 2026-12-24)."""
+        convs = [c for c in (self.conv_cls, self.conv_box, self.conv_dir_cls) if c is not None]
+        weight = torch.cat([c.weight.reshape(c.out_channels, -1) for c in convs])
+        bias = torch.cat([c.bias for c in convs])
+        out = F.linear(features.permute(0, 2, 3, 1), weight, bias)       # (B, H, W, sum of C_out)
+        maps = [m.permute(0, 3, 1, 2) for m in out.split([c.out_channels for c in convs], dim=-1)]
+        return AnchorHeadOutput(maps[0], maps[1], maps[2] if self.conv_dir_cls is not None else None)
 
     @staticmethod
     def openpcdet_layout(output: AnchorHeadOutput) -> tuple[Tensor, Tensor, Tensor | None]:
