@@ -207,7 +207,7 @@ def write_readme(out_dir: Path, cfg: DictConfig, records: list[dict[str, Any]], 
     lines = ["# Pose study results", "", "Made by (from the repository root):", "", "```", command, "```", "",
              f"Seeds: detector/training seed {cfg.seed}, sequence seed {cfg.sequences.seed}; "
              f"{cfg.sequences.num_frames} frames per path at 10 Hz; tau = {cfg.pose.tau} "
-             f"(to continue a track: {cfg.pose.get('tau_track') or cfg.pose.tau}); "
+             f"(to continue a track: {study_config(cfg).extract.gate(tracking=True)}); "
              f"filter {cfg.pose.filter.model}; device {records[0]['device'] if records else '?'}; "
              f"wall time {seconds / 60:.1f} min.", ""]
     for r in records:
