@@ -113,20 +113,16 @@ python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
 # root, one thread, beside a test suite.
 python -m bench.train model=pillarbin_cpu seed=0 train=cpu $LONG resume=true
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
-# 2026-12-24 (from 01:42 UTC, at 5da2620): two queues side by side, one thread a run (both paused
-# 01:46-01:50 and 01:52-02:05 while benchmarks and the DDP main-job runs had the machine):
-# Pillar-Bin seeds 1 and 2 of the 20-epoch recipe on the top-first root, then CenterPoint seeds
-# 0-2 and VoxelNet seeds 0-2 of the same recipe (/work/lanes.sh of that session ran exactly these).
+# 2026-12-24 (from 01:42 UTC, at 5da2620): one thread a run (paused 01:46-01:50, 01:52-02:05 and
+# for a minute at a time until 02:36 while benchmarks and the DDP main-job runs had the machine):
+# Pillar-Bin seeds 1 and 2 of the 20-epoch recipe on the top-first root side by side, then
+# CenterPoint seeds 0 and 1 side by side (from 02:25) with seed 2 started beside them at 02:42
+# (three runs on two cores until 03:33). VoxelNet's 20-epoch seeds did not fit the session.
 python -m bench.train model=pillarbin_cpu seed=1 train=cpu $LONG resume=true &
 python -m bench.train model=pillarbin_cpu seed=2 train=cpu $LONG resume=true &
 wait
 python -m bench.train model=centerpoint_cpu seed=0 train=cpu $LONG resume=true &
 python -m bench.train model=centerpoint_cpu seed=1 train=cpu $LONG resume=true &
-wait
 python -m bench.train model=centerpoint_cpu seed=2 train=cpu $LONG resume=true &
-python -m bench.train model=voxelnet_cpu seed=0 train=cpu $LONG resume=true &
-wait
-python -m bench.train model=voxelnet_cpu seed=1 train=cpu $LONG resume=true &
-python -m bench.train model=voxelnet_cpu seed=2 train=cpu $LONG resume=true &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
