@@ -21,7 +21,8 @@ likely to be the leader, so it needs less confidence than one that starts a trac
 threshold for both, a detector whose scores on a far leader sit around ``tau`` (PointPillars on
 the pose study's sequences at 17-19 m: median 0.45-0.51, its 0.4-0.5 bin 98 % correct) drops
 in-gate leader boxes frame after frame, loses the track, and the widened gate of a lost track
-takes a parked car scoring above ``tau`` instead (``results/pose_study/README.md``, 2026-12-24).
+takes a parked car scoring above ``tau`` instead (``results/README.md``, "Pose study", and
+``results/pose_study/relock_analysis/``, 2026-12-24).
 Two thresholds, high to start and low to continue, as multi-object trackers use (e.g.
 ByteTrack's second association of low-score boxes).
 """
