@@ -133,9 +133,10 @@ class AnchorHead(DenseHead):
     def _forward_channels_last(self, features: Tensor) -> AnchorHeadOutput:
         """The three 1x1 convolutions as one GEMM over the channels of an NHWC tensor, the same
         maps (as NCHW views of NHWC storage). Why: for a 1x1 convolution on one thread with a
-        batch under 16, ATen takes its THNN kernel (``use_mkldnn`` in ``Convolution.cpp``), which
-        on channels-last input costs SECOND-lite's rank step about a tenth of its time; a DDP rank
-        of one thread is that case (``results/benchmarks/train_speed.md``, 2026-12-24)."""
+        batch under 16, ATen takes its THNN kernel (``use_mkldnn`` in ``Convolution.cpp``): 81 of
+        580 ms of self CPU time in a profile of four steps of a one-thread DDP rank of SECOND-lite.
+        The GEMM costs most of that as well; the step gains about 2 %
+        (``results/benchmarks/train_speed.md``, 2026-12-24)."""
         convs = [c for c in (self.conv_cls, self.conv_box, self.conv_dir_cls) if c is not None]
         weight = torch.cat([c.weight.reshape(c.out_channels, -1) for c in convs])
         bias = torch.cat([c.bias for c in convs])
