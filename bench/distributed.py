@@ -17,7 +17,9 @@ unconditionally. What the loop relies on:
   ``forward``, while the loop trains through ``Detector.loss``), so gradients are averaged over
   ranks during ``backward`` and clipping sees the global gradient;
 * :class:`AgreedStop` makes a stop request (SIGINT/SIGTERM on any rank) stop every rank at the
-  same step; :func:`gather_objects` collects one object per rank (e.g. RNG states).
+  same step; :func:`gather_objects` collects one object per rank (e.g. RNG states);
+* :func:`run_rank` ends a rank's process without the interpreter's teardown, where torch's gloo
+  aborts now and then after the job's work is done.
 
 Fault injection for tests: ``BENCH_DIST_FAIL=<rank>:<step>`` makes that rank raise in its
 ``step``-th (1-based) training forward of this process (see :class:`LossForward`).
@@ -26,9 +28,11 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
+import traceback
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Any, Callable, Hashable, Sequence
+from typing import Any, Callable, Hashable, NoReturn, Sequence
 
 import torch
 import torch.distributed as dist
@@ -112,6 +116,49 @@ def _export_slurm_env() -> None:
 def shutdown() -> None:
     if dist.is_initialized():
         dist.destroy_process_group()
+
+
+def run_rank(main: Callable[[], object]) -> None:
+    """Run a command's ``main``; in a rank of a multi-process job (``WORLD_SIZE`` > 1), then end
+    the process at once with ``main``'s exit status (0, a ``SystemExit``'s code, or 1 after
+    printing an uncaught error's traceback), skipping the interpreter's teardown.
+
+    Why: with torch 2.13 on CPU, a process that has used a gloo process group sometimes aborts
+    while the interpreter shuts down, after its work is done and written ("terminate called
+    without an active exception", SIGABRT, no Python frame on the stack), and torchrun then fails
+    the whole job. It happened in 1 of 60 two-rank smoke runs of ``bench.train`` here (0 of 60
+    with this function) and in 5 of 30 runs of a 20-line DDP script that destroys its process
+    group with the DDP module still alive, against 0 of 30 ending with ``os._exit`` after
+    destroying the group (``results/flaky_tests/gloo_exit/``). Outside a multi-process job
+    ``main`` runs as usual.
+    """
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        main()
+        return
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if e.code is not None and not isinstance(e.code, int):
+            print(e.code, file=sys.stderr)
+    except BaseException:  # noqa: BLE001 - printed, then the process ends with status 1
+        traceback.print_exc()
+        code = 1
+    exit_process(code)
+
+
+def exit_process(code: int) -> NoReturn:
+    """``os._exit`` after flushing what teardown would have: the process group, log handlers
+    (file handlers close here) and the standard streams."""
+    shutdown()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def barrier(ctx: DistContext) -> None:

@@ -100,5 +100,6 @@ def cli(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    # Under torchrun, an uncaught error's traceback goes into the agent's failure summary.
-    elastic_record(cli)()
+    # Under torchrun, an uncaught error's traceback goes into the agent's failure summary; each
+    # rank then ends without the interpreter's teardown, where gloo sometimes aborts (run_rank).
+    D.run_rank(elastic_record(cli))

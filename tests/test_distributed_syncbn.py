@@ -9,7 +9,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from torch import nn
 
-from bench.distributed import CpuSyncBatchNorm, sync_batchnorm
+from bench.distributed import CpuSyncBatchNorm, exit_process, sync_batchnorm
 
 
 def _free_port() -> int:
@@ -40,6 +40,7 @@ def _worker(rank: int, port: int, x: torch.Tensor, out: dict) -> None:
         out["running_mean"] = bn.running_mean.clone()
         out["running_var"] = bn.running_var.clone()
     dist.destroy_process_group()
+    exit_process(0)  # as bench.train's ranks end: without the teardown where gloo may abort
 
 
 def test_cpu_sync_batchnorm_matches_one_process():

@@ -91,12 +91,14 @@ def _worker(rank: int, port: int, data_dir: Path, ckpt_dir: Path, overrides: lis
                       LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE="2")
     from bench import distributed as D
 
-    ctx = D.init("cpu", timeout_s=120)
-    try:
-        res = _train(_cfg(data_dir, overrides), ckpt_dir, ctx)
-        out[rank] = res
-    finally:
-        D.shutdown()
+    def main() -> None:
+        ctx = D.init("cpu", timeout_s=120)
+        try:
+            out[rank] = _train(_cfg(data_dir, overrides), ckpt_dir, ctx)
+        finally:
+            D.shutdown()
+
+    D.run_rank(main)  # as bench.train's ranks end: without the teardown where gloo may abort
 
 
 def _free_port() -> int:
