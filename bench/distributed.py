@@ -120,8 +120,9 @@ def shutdown() -> None:
 
 def run_rank(main: Callable[[], object]) -> None:
     """Run a command's ``main``; in a rank of a multi-process job (``WORLD_SIZE`` > 1), then end
-    the process at once with ``main``'s exit status (0, a ``SystemExit``'s code, or 1 after
-    printing an uncaught error's traceback), skipping the interpreter's teardown.
+    the process at once with ``main``'s exit status (0, a ``SystemExit``'s code, or after
+    printing an uncaught error's traceback 1, 130 for ``KeyboardInterrupt``), skipping the
+    interpreter's teardown.
 
     Why: with torch 2.13 on CPU, a process that has used a gloo process group sometimes aborts
     while the interpreter shuts down, after its work is done and written ("terminate called
@@ -142,9 +143,9 @@ def run_rank(main: Callable[[], object]) -> None:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
         if e.code is not None and not isinstance(e.code, int):
             print(e.code, file=sys.stderr)
-    except BaseException:  # noqa: BLE001 - printed, then the process ends with status 1
+    except BaseException as e:  # noqa: BLE001 - printed, then the process ends as Python would
         traceback.print_exc()
-        code = 1
+        code = 130 if isinstance(e, KeyboardInterrupt) else 1
     exit_process(code)
 
 

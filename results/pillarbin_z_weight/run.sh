@@ -25,3 +25,6 @@ python -m bench.train model=pillarbin_cpu seed=0 train=cpu model.head.loss_weigh
 python -m bench.train model=pillarbin_cpu seed=1 train=cpu model.head.loss_weights.z=2.0 $LONG resume=true &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# Then seed 2 alone (beside VoxelNet's two runs), so that the weight has three seeds as the default has.
+python -m bench.train model=pillarbin_cpu seed=2 train=cpu model.head.loss_weights.z=2.0 $LONG resume=true
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
