@@ -100,7 +100,9 @@ class BinTargets(NamedTuple):
     z: Tensor
 
 
-_DEFAULT_LOSS_WEIGHTS = {"cls": 1.0, "bin": 1.0, "res": 1.0, "z": 1.0, "size": 1.0}
+# z at 2.0 (1.0 until 2026-12-24): at 1.0 the box centre's z converged late and at a
+# seed-dependent epoch (results/pillarbin_z_weight/README.md).
+_DEFAULT_LOSS_WEIGHTS = {"cls": 1.0, "bin": 1.0, "res": 1.0, "z": 2.0, "size": 1.0}
 
 
 class BinHead(DenseHead):

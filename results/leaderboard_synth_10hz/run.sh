@@ -126,3 +126,12 @@ python -m bench.train model=centerpoint_cpu seed=1 train=cpu $LONG resume=true &
 python -m bench.train model=centerpoint_cpu seed=2 train=cpu $LONG resume=true &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-24 (from 04:24 UTC, at 8e889c6): VoxelNet seeds 0 and 1 of the 20-epoch recipe on the
+# top-first root side by side, one thread each (beside the gloo flake loops and, from 05:01, two
+# Pillar-Bin runs of ../pillarbin_z_weight/run.sh); seed 2 from 06:15 (at a0fafc8; it did not
+# finish in the session: resume=true continues it).
+python -m bench.train model=voxelnet_cpu seed=0 train=cpu $LONG resume=true &
+python -m bench.train model=voxelnet_cpu seed=1 train=cpu $LONG resume=true &
+wait
+python -m bench.train model=voxelnet_cpu seed=2 train=cpu $LONG resume=true
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"

@@ -16,7 +16,10 @@ size_templates:         # (l, w, h) per class, K rows each (same K for every cla
   Car: [[3.9, 1.6, 1.56]]
   Pedestrian: [[0.8, 0.6, 1.73]]
   Cyclist: [[1.76, 0.6, 1.73]]
-loss_weights: {cls: 1.0, bin: 1.0, res: 1.0, z: 1.0, size: 1.0}
+# z 2.0 (1.0 until 2026-12-24): the z term's weight per metre then equals CenterPoint's (loc_weight
+# 2.0 on z in metres). At the 20-epoch CPU recipe, three seeds: Car 3D AP_R40 moderate 76.79 +- 2.68
+# against 51.75 +- 19.74 with 1.0, BEV 94.52 against 95.31 (results/pillarbin_z_weight/README.md).
+loss_weights: {cls: 1.0, bin: 1.0, res: 1.0, z: 2.0, size: 1.0}
 focal_alpha: 0.25
 focal_gamma: 2.0
 smooth_l1_beta: 0.1111111111111111   # 1/9, as the anchor head
