@@ -16,6 +16,11 @@ weights are kept as ``checkpoints/best.pt``, and the plateau rule (:func:`platea
     plateau when r - b <= max(h, ``train.plateau_min_delta``): the last k evaluations did not
     improve on the earlier best by more than its noise.
 
+Only evaluations after the one-cycle schedule's warm-up (``train.pct_start`` of
+``train.max_epochs``, where the learning rate peaks) are judged: while the rate still rises the
+AP can sit near zero for several evaluations (VoxelNet seed 2 of the 20-epoch leaderboard recipe
+scored 3.90, 0.42, 4.61, 0.85 at epochs 2-8 and the rule, judging those, stopped it at the peak).
+
 ``train.until_plateau=true`` stops training at the first plateau (or at ``train.max_epochs``).
 
 Training time excludes the evaluations; CPU time is the process's user + system time plus that
@@ -119,6 +124,7 @@ class Settings:
     max_epochs: int           # the epochs the schedule spans (train.epochs unless until_plateau)
     patience: int
     min_delta: float
+    warmup_epochs: float = 0.0  # the plateau rule judges only evaluations after this epoch
 
     @classmethod
     def from_config(cls, cfg: Any) -> Settings:
@@ -138,8 +144,9 @@ class Settings:
         if patience < 1:
             raise ValueError(f"train.patience={patience}: at least 1 evaluation")
         key = parse_metric(e.get("metric", "Car.3d.R40.moderate"), list(cfg.dataset.class_names))
+        warmup = float(t.get("pct_start", 0.0)) * cap  # the one-cycle peak (bench.loop.engine)
         return cls(None if every is None else int(every), key, until, cap, patience,
-                   float(t.get("plateau_min_delta", 0.0)))
+                   float(t.get("plateau_min_delta", 0.0)), warmup)
 
     def due(self, epochs_done: int) -> bool:
         """Whether the loop evaluates after ``epochs_done`` epochs (the last one is left to the
@@ -190,16 +197,19 @@ class LearningCurve:
         return previous is None or point["metric"] > previous["metric"]
 
     def verdict(self) -> Verdict:
-        return plateau(self.points, self.settings.patience, self.settings.min_delta, self.settings.key.name)
+        s = self.settings
+        return plateau(self.points, s.patience, s.min_delta, s.key.name, s.warmup_epochs)
 
 
 def plateau(points: Sequence[Mapping[str, Any]], patience: int, min_delta: float = 0.0,
-            name: str = "the metric") -> Verdict:
-    """The plateau rule of the module docstring over ``points`` (each with ``epoch``, ``metric``
-    and ``metric_interval``)."""
+            name: str = "the metric", warmup_epochs: float = 0.0) -> Verdict:
+    """The plateau rule of the module docstring over the ``points`` (each with ``epoch``,
+    ``metric`` and ``metric_interval``) taken after epoch ``warmup_epochs``."""
+    points = [p for p in points if p["epoch"] > warmup_epochs]
     n = len(points)
     if n <= patience:
-        return Verdict(None, f"{n} evaluation(s): a plateau needs more than train.patience={patience}")
+        after = f" after the learning rate's warm-up (epoch {warmup_epochs:g})" if warmup_epochs > 0 else ""
+        return Verdict(None, f"{n} evaluation(s){after}: a plateau needs more than train.patience={patience}")
     earlier, recent = points[: n - patience], points[n - patience:]
     ref = max(earlier, key=lambda p: (p["metric"], -p["epoch"]))
     top = max(recent, key=lambda p: (p["metric"], -p["epoch"]))
