@@ -135,3 +135,16 @@ python -m bench.train model=voxelnet_cpu seed=1 train=cpu $LONG resume=true &
 wait
 python -m bench.train model=voxelnet_cpu seed=2 train=cpu $LONG resume=true
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-24 (from 07:08 UTC, at e700a73's plateau rule: only evaluations after the one-cycle
+# warm-up are judged): VoxelNet seed 2, which the old rule had stopped after epoch 8, resumed from
+# its epoch-8 checkpoint (the epoch-8 evaluation redone, the same 0.85) and trained to its cap;
+# SeSame-voxel and SeSame-pillar (ground-truth semantics), seed 0, of the 20-epoch recipe beside
+# it, one thread each (the pose study's Pillar-Bin trainings beside them 07:10-07:19); then
+# Pillar-Bin seed 0 with a 40-epoch cap, to see how far the 20-epoch rows still were.
+python -m bench.train model=voxelnet_cpu seed=2 train=cpu $LONG resume=true
+python -m bench.train model=sesame_pillar_cpu dataset=synth_painted_gt seed=0 train=cpu $LONG resume=true &
+python -m bench.train model=sesame_voxel_cpu dataset=synth_painted_gt seed=0 train=cpu $LONG resume=true &
+wait
+python -m bench.train model=pillarbin_cpu seed=0 train=cpu eval.every=2 train.until_plateau=true train.max_epochs=40 \
+    threads=1 train.progress=false results_dir=$R resume=true
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
