@@ -47,22 +47,24 @@ def test_plateau_rule_compares_the_last_k_with_the_earlier_best_and_its_noise() 
     assert too_few.reached is None and "train.patience=2" in too_few.detail
 
 
-def test_plateau_rule_waits_for_the_learning_rate_warm_up() -> None:
-    # VoxelNet seed 2 of the 20-epoch recipe: near-zero AP while the one-cycle rate still rose
-    # (peak at 0.4 x 20 = epoch 8); judged, those points made a "plateau" at the peak.
-    warm = [_point(e, v, half=3.0) for e, v in zip((2, 4, 6, 8), (3.90, 0.42, 4.61, 0.85))]
-    assert C.plateau(warm, patience=3).reached is True
-    v = C.plateau(warm, patience=3, warmup_epochs=8.0)
-    assert v.reached is None and "warm-up (epoch 8)" in v.detail
-    later = warm + [_point(e, v, half=3.0) for e, v in zip((10, 12, 14, 16), (20.0, 40.0, 41.0, 40.5))]
-    assert C.plateau(later[:7], patience=3, warmup_epochs=8.0).reached is None  # 10, 12, 14: 3 after it
-    v = C.plateau(later, patience=3, warmup_epochs=8.0)  # epoch 10 against 12-16, warm-up ignored
-    assert v.reached is False and "epoch 10" in v.detail and "+21.00" in v.detail
-    s = C.Settings.from_config(_cfg(**{"eval.every": 2, "train.until_plateau": True, "train.max_epochs": 20,
+def test_plateau_rule_judges_only_the_annealed_half_of_the_schedule() -> None:
+    # Pillar-Bin seed 0 with a 40-epoch cap (the leaderboard's 2026-12-24 run): AP swings at the
+    # one-cycle peak; judging every point after the warm-up, the rule stopped it at epoch 28.
+    swings = [_point(e, v, half=5.5) for e, v in zip(range(18, 30, 2), (14.59, 21.73, 38.42, 21.62, 15.88, 26.89))]
+    assert C.plateau(swings, patience=3).reached is True
+    v = C.plateau(swings, patience=3, judged_after=28.0)
+    assert v.reached is None and "after epoch 28 (the annealed half" in v.detail
+    tail = swings + [_point(e, v, half=4.0) for e, v in zip(range(30, 42, 2), (50.0, 62.0, 70.0, 74.0, 75.0, 74.5))]
+    v = C.plateau(tail[:10], patience=3, judged_after=28.0)  # 30 against 32-36: still improving
+    assert v.reached is False and "epoch 30" in v.detail and "+24.00" in v.detail
+    v = C.plateau(tail, patience=3, judged_after=28.0)      # 34 (70 +- 4) against 36-40 (75.0)
+    assert v.reached is False and "+5.00" in v.detail
+    assert C.plateau(tail, patience=2, judged_after=28.0).reached is True  # 36 (74) against 38-40 (75)
+    s = C.Settings.from_config(_cfg(**{"eval.every": 2, "train.until_plateau": True, "train.max_epochs": 40,
                                        "train.pct_start": 0.4}))
-    assert s.warmup_epochs == pytest.approx(8.0)
+    assert s.judged_after == pytest.approx(28.0)
     lc = C.LearningCurve(s)
-    for p in warm:
+    for p in swings:
         lc.add(p)
     assert lc.verdict().reached is None
 
@@ -220,16 +222,16 @@ def _scores(points: list[dict]) -> list[tuple]:
 @pytest.mark.slow
 def test_a_run_that_cannot_improve_stops_at_its_plateau_and_keeps_the_best(data_dir: Path, tmp_path: Path) -> None:
     results = tmp_path / "results"
-    args = ("train.lr=0", "eval.every=1", "train.until_plateau=true", "train.max_epochs=4", "train.patience=1",
-            "train.keep_checkpoints=3")
+    args = ("train.lr=0", "eval.every=1", "train.until_plateau=true", "train.max_epochs=8", "train.patience=1",
+            "train.keep_checkpoints=8")
     rec = _train(data_dir, results, "flat", *args)
     run = results / "runs" / "flat"
     assert rec["status"] == "completed"
     assert rec["stop"]["reason"] == "plateau" and rec["stop"]["plateau_reached"] is True
     assert "no improvement beyond the noise" in rec["stop"]["detail"]
-    # The warm-up (pct_start 0.4 of 4 epochs) ends at epoch 1.6: epochs 2 and 3 are judged.
-    assert rec["train"]["epochs"] == 3 and rec["train"]["max_epochs"] == 4 and len(rec["train"]["loss_history"]) == 3
-    assert [p["epoch"] for p in rec["curve"]] == [1, 2, 3] and rec["curve"][2]["metric"] == rec["curve"][0]["metric"]
+    # The annealed half of 8 epochs (pct_start 0.4) starts after epoch 5.6: epochs 6 and 7 are judged.
+    assert rec["train"]["epochs"] == 7 and rec["train"]["max_epochs"] == 8 and len(rec["train"]["loss_history"]) == 7
+    assert [p["epoch"] for p in rec["curve"]] == list(range(1, 8)) and rec["curve"][6]["metric"] == rec["curve"][0]["metric"]
     for p in rec["curve"]:
         assert set(p["ap"]) >= {"Car", "intervals"} and set(p["ap"]["Car"]) == {"bev", "3d"}
         assert p["recall"]["pre_nms"] and p["train_cpu_s"] > 0 and p["wall_s"] > p["train_wall_s"] > 0
@@ -237,10 +239,10 @@ def test_a_run_that_cannot_improve_stops_at_its_plateau_and_keeps_the_best(data_
     assert rec["best"]["epoch"] == 1  # equal figures: the earliest point is the best
     assert _same(_weights(run / "checkpoints" / "best.pt"), _weights(run / "checkpoints" / "epoch_001.pt"))
     on_disk = json.loads((run / "metrics.json").read_text())
-    assert on_disk["stop"] == rec["stop"] and len(on_disk["curve"]) == 3
-    assert len((run / "curve.csv").read_text().splitlines()) == 4 and (run / "curve.png").is_file()
+    assert on_disk["stop"] == rec["stop"] and len(on_disk["curve"]) == 7
+    assert len((run / "curve.csv").read_text().splitlines()) == 8 and (run / "curve.png").is_file()
     again = _train(data_dir, results, "flat", *args, "resume=true")  # a stopped run stays stopped
-    assert again["train"]["epochs"] == 3 and again["stop"]["reason"] == "plateau"
+    assert again["train"]["epochs"] == 7 and again["stop"]["reason"] == "plateau"
     assert _scores(again["curve"]) == _scores(rec["curve"])
 
 

@@ -16,10 +16,13 @@ weights are kept as ``checkpoints/best.pt``, and the plateau rule (:func:`platea
     plateau when r - b <= max(h, ``train.plateau_min_delta``): the last k evaluations did not
     improve on the earlier best by more than its noise.
 
-Only evaluations after the one-cycle schedule's warm-up (``train.pct_start`` of
-``train.max_epochs``, where the learning rate peaks) are judged: while the rate still rises the
-AP can sit near zero for several evaluations (VoxelNet seed 2 of the 20-epoch leaderboard recipe
-scored 3.90, 0.42, 4.61, 0.85 at epochs 2-8 and the rule, judging those, stopped it at the peak).
+Only evaluations in the annealed half of the one-cycle schedule are judged: after epoch
+(1 + ``train.pct_start``) / 2 x ``train.max_epochs`` (epoch 14 of 20, 28 of 40 at the default
+0.4), where the cosine decay has brought the learning rate to about half its peak. Before that,
+AP swings between evaluations by more than its bootstrap noise: near zero while the rate rises
+(VoxelNet seed 2 of the 20-epoch leaderboard recipe: 3.90, 0.42, 4.61, 0.85 at epochs 2-8), and
+up and down at the peak (Pillar-Bin with a 40-epoch cap: 14.59, 21.73, 38.42, 21.62, 15.88 at
+epochs 18-26); judging those points stopped both runs long before their schedules annealed.
 
 ``train.until_plateau=true`` stops training at the first plateau (or at ``train.max_epochs``).
 
@@ -124,7 +127,7 @@ class Settings:
     max_epochs: int           # the epochs the schedule spans (train.epochs unless until_plateau)
     patience: int
     min_delta: float
-    warmup_epochs: float = 0.0  # the plateau rule judges only evaluations after this epoch
+    judged_after: float = 0.0  # the plateau rule judges only evaluations after this epoch
 
     @classmethod
     def from_config(cls, cfg: Any) -> Settings:
@@ -144,9 +147,10 @@ class Settings:
         if patience < 1:
             raise ValueError(f"train.patience={patience}: at least 1 evaluation")
         key = parse_metric(e.get("metric", "Car.3d.R40.moderate"), list(cfg.dataset.class_names))
-        warmup = float(t.get("pct_start", 0.0)) * cap  # the one-cycle peak (bench.loop.engine)
+        # Half-way through the one-cycle decay (bench.loop.engine): the peak is at pct_start.
+        judged_after = (1.0 + float(t.get("pct_start", 0.0))) / 2.0 * cap
         return cls(None if every is None else int(every), key, until, cap, patience,
-                   float(t.get("plateau_min_delta", 0.0)), warmup)
+                   float(t.get("plateau_min_delta", 0.0)), judged_after)
 
     def due(self, epochs_done: int) -> bool:
         """Whether the loop evaluates after ``epochs_done`` epochs (the last one is left to the
@@ -198,17 +202,17 @@ class LearningCurve:
 
     def verdict(self) -> Verdict:
         s = self.settings
-        return plateau(self.points, s.patience, s.min_delta, s.key.name, s.warmup_epochs)
+        return plateau(self.points, s.patience, s.min_delta, s.key.name, s.judged_after)
 
 
 def plateau(points: Sequence[Mapping[str, Any]], patience: int, min_delta: float = 0.0,
-            name: str = "the metric", warmup_epochs: float = 0.0) -> Verdict:
+            name: str = "the metric", judged_after: float = 0.0) -> Verdict:
     """The plateau rule of the module docstring over the ``points`` (each with ``epoch``,
-    ``metric`` and ``metric_interval``) taken after epoch ``warmup_epochs``."""
-    points = [p for p in points if p["epoch"] > warmup_epochs]
+    ``metric`` and ``metric_interval``) taken after epoch ``judged_after``."""
+    points = [p for p in points if p["epoch"] > judged_after]
     n = len(points)
     if n <= patience:
-        after = f" after the learning rate's warm-up (epoch {warmup_epochs:g})" if warmup_epochs > 0 else ""
+        after = f" after epoch {judged_after:g} (the annealed half of the schedule)" if judged_after > 0 else ""
         return Verdict(None, f"{n} evaluation(s){after}: a plateau needs more than train.patience={patience}")
     earlier, recent = points[: n - patience], points[n - patience:]
     ref = max(earlier, key=lambda p: (p["metric"], -p["epoch"]))
