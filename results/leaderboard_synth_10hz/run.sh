@@ -148,3 +148,9 @@ wait
 python -m bench.train model=pillarbin_cpu seed=0 train=cpu eval.every=2 train.until_plateau=true train.max_epochs=40 \
     threads=1 train.progress=false results_dir=$R resume=true
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-24 09:25-09:54 UTC (at cfb1ec5): PV-RCNN++ seeds 0 and 1 of the 20-epoch recipe side by
+# side, one thread each, about 6.7 min an epoch; stopped with SIGTERM after epoch 4 (checkpoint
+# kept, status "interrupted") at the session's end: the same commands continue them.
+python -m bench.train model=pv_rcnn_pp_cpu seed=0 train=cpu $LONG resume=true &
+python -m bench.train model=pv_rcnn_pp_cpu seed=1 train=cpu $LONG resume=true &
+wait
