@@ -33,6 +33,7 @@ import logging
 import shutil
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -113,6 +114,122 @@ def _speed_options(options: train_speed.SpeedOptions, state: dict[str, Any] | No
     return resolved, record
 
 
+@dataclass
+class _Optimization:
+    """The optimizer, its one-cycle schedule and the mixed-precision settings of a run."""
+
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    use_amp: bool
+    amp_dtype: torch.dtype
+    scaler: torch.amp.GradScaler | None
+
+    @classmethod
+    def build(cls, t: DictConfig, model: torch.nn.Module, total_steps: int, device: str) -> _Optimization:
+        optimizer, scheduler = engine.build_optimizer(
+            model, lr=t.lr, weight_decay=t.weight_decay, total_steps=total_steps, betas=t.betas,
+            pct_start=t.pct_start, div_factor=t.div_factor, final_div_factor=t.final_div_factor, moms=t.moms,
+            decay_all=bool(t.get("weight_decay_all", True)))
+        use_amp = bool(t.amp) and device.startswith("cuda")
+        amp_dtype = _amp_dtype(t.amp_dtype)
+        scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
+        return cls(optimizer, scheduler, use_amp, amp_dtype, scaler)
+
+
+@dataclass
+class _Resumed:
+    """Where a run continues: from a checkpoint, or from the start (the defaults)."""
+
+    pos: ckpt.Position = field(default_factory=ckpt.Position)
+    history: list[float] = field(default_factory=list)   # each finished epoch's mean loss
+    rng: Any = None            # this rank's RNG state, for a resume in the middle of an epoch
+    sums: dict[str, float] | None = None   # the unfinished epoch's loss-term sums so far
+    record: dict[str, Any] | None = None   # metrics.json train.resumed_from
+
+
+def _restore(state: dict[str, Any] | None, latest: Path, cfg: DictConfig, config_key: str,
+             model: torch.nn.Module, opt: _Optimization, lc: LearningCurve, ctx: D.DistContext) -> _Resumed:
+    """Load a checkpoint's weights, optimizer, schedule and curve into the run (``state`` None:
+    a fresh start). Raises RuntimeError when the checkpoint belongs to another configuration."""
+    if state is None:
+        return _Resumed()
+    if state["meta"]["config_key"] != config_key or state["meta"]["seed"] != cfg.seed:
+        raise RuntimeError(f"{latest} was written by another configuration (key {state['meta']['config_key']}, "
+                           f"seed {state['meta']['seed']}; this run: {config_key}, seed {cfg.seed}); resume "
+                           f"continues the same run only - use another run_name or resume=false")
+    model.load_state_dict(state["model"])
+    opt.optimizer.load_state_dict(state["optimizer"])
+    opt.scheduler.load_state_dict(state["scheduler"])
+    if opt.scaler is not None and state.get("scaler"):
+        opt.scaler.load_state_dict(state["scaler"])
+    pos = ckpt.Position(state["epoch"], state["batch"], state["step"])
+    lc.load_state(state.get("curve"))
+    rngs = state.get("rng_ranks") or [state["rng"]]
+    mid_epoch = bool(pos.batch)
+    log.info("resuming from %s: %d epoch(s) and %d batch(es) done, step %d", latest, pos.epoch, pos.batch, pos.step)
+    return _Resumed(pos, list(state.get("loss_history", [])),
+                    (rngs[ctx.rank] if len(rngs) == ctx.world_size else rngs[0]) if mid_epoch else None,
+                    state.get("epoch_sums") if mid_epoch else None,
+                    {"epoch": pos.epoch, "batch": pos.batch, "step": pos.step, "file": latest.name})
+
+
+@dataclass
+class _Checkpointer:
+    """Writes the run's checkpoints: weights, optimizer, schedule, curve and every rank's RNG."""
+
+    ckpt_dir: Path
+    keep: int
+    model: torch.nn.Module
+    opt: _Optimization
+    lc: LearningCurve
+    history: list[float]      # the run's, appended to as epochs finish
+    meta: dict[str, Any]
+    ctx: D.DistContext
+
+    def state_dict(self, epoch_sums: dict[str, float] | None = None) -> dict[str, Any]:
+        # Each rank's RNG state: a mid-epoch resume with the same world size restores every
+        # rank's own, so anything that samples during training continues as if uninterrupted.
+        # A collective: all ranks call it.
+        ctx, opt = self.ctx, self.opt
+        rngs = D.gather_objects(seeding.rng_state(), ctx)
+        return {"model": self.model.state_dict(), "optimizer": opt.optimizer.state_dict(),
+                "scheduler": opt.scheduler.state_dict(), "scaler": opt.scaler.state_dict() if opt.scaler else None,
+                "rng": rngs[0], "rng_ranks": rngs if ctx.distributed else None, "loss_history": list(self.history),
+                "epoch_sums": epoch_sums, "world_size": ctx.world_size, "curve": self.lc.state(), "meta": self.meta}
+
+    def save(self, position: ckpt.Position, epoch_sums: dict[str, float] | None = None) -> Path:
+        """Rank 0 writes; the others only learn the path (they hold the same weights). A
+        collective, like :meth:`state_dict`."""
+        state = self.state_dict(epoch_sums)
+        if self.ctx.is_main:
+            return ckpt.save(self.ckpt_dir, state, position, keep=self.keep)
+        return self.ckpt_dir / (f"epoch_{position.epoch:03d}.pt" if position.batch == 0 else "interrupt.pt")
+
+
+def _epoch_losses(lc: LearningCurve, history: Sequence[float], epochs_done: int) -> dict[str, float]:
+    """The mean loss terms of epoch ``epochs_done`` (checkpoints of older runs kept the total only)."""
+    i = epochs_done - 1
+    return lc.parts_history[i] if len(lc.parts_history) == len(history) else {"loss": history[i]}
+
+
+def _add_point(lc: LearningCurve, epochs_done: int, step: int, losses: dict[str, float], scored: dict[str, Any],
+               eval_s: float, ckpt_dir: Path, best_state: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """Add an evaluation to the curve; a new best writes ``checkpoints/best.pt`` (``best_state()``)."""
+    point = make_point(epochs_done, step, lc.clock, losses, scored, lc.settings.key, eval_s)
+    if lc.add(point):
+        ckpt.save_best(ckpt_dir, best_state(), {"epoch": epochs_done, "step": step, "metric": lc.settings.key.name,
+                                                "value": point["metric"], "interval": point["metric_interval"]})
+    return point
+
+
+def _mean_over_ranks(res: engine.EpochResult, ctx: D.DistContext) -> None:
+    """Under DDP: the global batch's loss terms in ``res`` (each rank saw its share only)."""
+    if ctx.distributed:
+        res.sums = D.mean_over_ranks(res.sums, ctx)
+        res.parts = {k: v / max(1, res.batches_done) for k, v in res.sums.items()}
+        res.mean_loss = res.parts.get("loss", float("nan"))
+
+
 def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckpt_dir: Path,
         config_key: str, stop: StopRequest, ctx: D.DistContext | None = None,
         score: Callable[[], dict[str, Any] | None] | None = None, curve: LearningCurve | None = None,
@@ -142,6 +259,8 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
     local_batch = per_rank_batch(int(t.batch_size), ctx)
     latest = ckpt.latest(ckpt_dir) if cfg.resume else None
     state = ckpt.load(latest) if latest is not None else None
+    if cfg.resume and state is None:
+        log.info("resume=true but %s holds no checkpoint: starting fresh", ckpt_dir)
     speed, bf16_auto = _speed_options(train_speed.SpeedOptions.from_config(t.get("speed")), state, model, train_ds,
                                       local_batch, int(cfg.seed), device, ctx)
     speed = train_speed.apply(model, speed, device)
@@ -150,52 +269,11 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
     if per_epoch < 1:
         raise ValueError(f"the train split ({cfg.dataset.train_split}) has {len(train_ds)} frames: no full batch of "
                          f"train.batch_size={t.batch_size} (drop_last={t.drop_last}); lower the batch size")
-    optimizer, scheduler = engine.build_optimizer(
-        model, lr=t.lr, weight_decay=t.weight_decay, total_steps=cap * per_epoch, betas=t.betas,
-        pct_start=t.pct_start, div_factor=t.div_factor, final_div_factor=t.final_div_factor, moms=t.moms,
-        decay_all=bool(t.get("weight_decay_all", True)))
-    use_amp = bool(t.amp) and device.startswith("cuda")
-    amp_dtype = _amp_dtype(t.amp_dtype)
-    scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
-
-    pos, history, resume_rng, resume_sums, resumed_from = ckpt.Position(), [], None, None, None
-    if state is not None:
-        if state["meta"]["config_key"] != config_key or state["meta"]["seed"] != cfg.seed:
-            raise RuntimeError(f"{latest} was written by another configuration (key {state['meta']['config_key']}, "
-                               f"seed {state['meta']['seed']}; this run: {config_key}, seed {cfg.seed}); resume "
-                               f"continues the same run only - use another run_name or resume=false")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        if scaler is not None and state.get("scaler"):
-            scaler.load_state_dict(state["scaler"])
-        pos = ckpt.Position(state["epoch"], state["batch"], state["step"])
-        history = list(state.get("loss_history", []))
-        lc.load_state(state.get("curve"))
-        rngs = state.get("rng_ranks") or [state["rng"]]
-        resume_rng = (rngs[ctx.rank] if len(rngs) == ctx.world_size else rngs[0]) if pos.batch else None
-        resume_sums = state.get("epoch_sums") if pos.batch else None
-        resumed_from = {"epoch": pos.epoch, "batch": pos.batch, "step": pos.step, "file": latest.name}
-        log.info("resuming from %s: %d epoch(s) and %d batch(es) done, step %d", latest, pos.epoch, pos.batch, pos.step)
-    elif cfg.resume:
-        log.info("resume=true but %s holds no checkpoint: starting fresh", ckpt_dir)
-
-    def state_dict(epoch_sums: dict[str, float] | None = None) -> dict[str, Any]:
-        # Each rank's RNG state: a mid-epoch resume with the same world size restores every
-        # rank's own, so anything that samples during training continues as if uninterrupted.
-        # A collective: all ranks call it.
-        rngs = D.gather_objects(seeding.rng_state(), ctx)
-        return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict() if scaler else None,
-                "rng": rngs[0], "rng_ranks": rngs if ctx.distributed else None, "loss_history": list(history),
-                "epoch_sums": epoch_sums, "world_size": ctx.world_size, "curve": lc.state(),
-                "meta": state_dict_meta}
-
-    def save(state: dict[str, Any], position: ckpt.Position) -> Path:
-        """Rank 0 writes; the others only learn the path (they hold the same weights)."""
-        if ctx.is_main:
-            return ckpt.save(ckpt_dir, state, position, keep=t.keep_checkpoints)
-        return ckpt_dir / (f"epoch_{position.epoch:03d}.pt" if position.batch == 0 else "interrupt.pt")
+    opt = _Optimization.build(t, model, cap * per_epoch, device)
+    resumed = _restore(state, latest, cfg, config_key, model, opt, lc, ctx)
+    pos, history = resumed.pos, resumed.history
+    meta = {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key, "speed": speed.as_dict()}
+    saver = _Checkpointer(ckpt_dir, int(t.keep_checkpoints), model, opt, lc, history, meta, ctx)
 
     def evaluate_now(epochs_done: int, step: int) -> bool:
         """Score the val split and add the point (best checkpoint, publish); True, on every rank,
@@ -205,13 +283,8 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
         lc.clock.eval_wall_s += time.perf_counter() - t0
         reached = False
         if ctx.is_main:
-            i = epochs_done - 1
-            losses = lc.parts_history[i] if len(lc.parts_history) == len(history) else {"loss": history[i]}
-            point = make_point(epochs_done, step, lc.clock, losses, scored, lc.settings.key, time.perf_counter() - t0)
-            if lc.add(point):
-                ckpt.save_best(ckpt_dir, {"model": model.state_dict(), "meta": state_dict_meta},
-                               {"epoch": epochs_done, "step": step, "metric": lc.settings.key.name,
-                                "value": point["metric"], "interval": point["metric_interval"]})
+            point = _add_point(lc, epochs_done, step, _epoch_losses(lc, history, epochs_done), scored,
+                               time.perf_counter() - t0, ckpt_dir, lambda: {"model": model.state_dict(), "meta": meta})
             verdict = lc.verdict()
             log.info("epoch %d: %s = %.2f; %s", epochs_done, lc.settings.key.name, point["metric"], verdict.detail)
             if publish is not None:
@@ -219,8 +292,6 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
             reached = lc.settings.until_plateau and verdict.reached is True
         return D.broadcast_flag(reached, ctx)
 
-    state_dict_meta = {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key,
-                       "speed": speed.as_dict()}
     t_start, step = time.perf_counter(), pos.step
     at_plateau = False
     if score is not None and pos.batch == 0 and pos.epoch > 0:
@@ -243,27 +314,23 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
                                     rank=ctx.rank, world_size=ctx.world_size)
         wall0, cpu0 = time.perf_counter(), cpu_seconds()
         res = engine.train_one_epoch(
-            model, loader, optimizer, scheduler, device=device, epoch=epoch, num_batches=per_epoch, step=step,
-            start_batch=start_batch, resume_rng=resume_rng if start_batch else None, grad_clip=t.grad_clip,
-            amp=use_amp, amp_dtype=amp_dtype, scaler=scaler, stop=stop, progress=t.progress and ctx.is_main,
-            sums=resume_sums if start_batch else None, loss_fn=loss_fn, on_step=on_step,
-            desc=f"epoch {epoch + 1}/{cap}")
+            model, loader, opt.optimizer, opt.scheduler, device=device, epoch=epoch, num_batches=per_epoch,
+            step=step, start_batch=start_batch, resume_rng=resumed.rng if start_batch else None,
+            grad_clip=t.grad_clip, amp=opt.use_amp, amp_dtype=opt.amp_dtype, scaler=opt.scaler, stop=stop,
+            progress=t.progress and ctx.is_main, sums=resumed.sums if start_batch else None, loss_fn=loss_fn,
+            on_step=on_step, desc=f"epoch {epoch + 1}/{cap}")
         step = res.step
         thru.add(res.frames * ctx.world_size, res.seconds, res.data_wait_s)
         lc.clock.train_wall_s += time.perf_counter() - wall0
         lc.clock.train_cpu_s += D.mean_over_ranks({"cpu": cpu_seconds() - cpu0}, ctx)["cpu"] * ctx.world_size
-        if ctx.distributed:  # the global batch's loss (rank 0 alone saw half of it)
-            res.sums = D.mean_over_ranks(res.sums, ctx)
-            n = max(1, res.batches_done)
-            res.parts = {k: v / n for k, v in res.sums.items()}
-            res.mean_loss = res.parts.get("loss", float("nan"))
+        _mean_over_ranks(res, ctx)
         if res.stopped:
-            path = save(state_dict(res.sums), ckpt.Position(epoch, res.batches_done, step))
+            path = saver.save(ckpt.Position(epoch, res.batches_done, step), res.sums)
             raise Interrupted(stop.signum or 2, str(path))
         history.append(res.mean_loss)
         lc.parts_history.append(dict(res.parts))
         epochs_done = epoch + 1
-        path = save(state_dict(), ckpt.Position(epoch + 1, 0, step))
+        path = saver.save(ckpt.Position(epoch + 1, 0, step))
         terms = " ".join(f"{k}={v:.3f}" for k, v in res.parts.items() if k != "loss")
         log.info("epoch %d/%d: loss %.4f (%s) %.1f frames/s; checkpoint %s", epoch + 1, cap, res.mean_loss,
                  terms, res.frames * ctx.world_size / max(res.seconds, 1e-9), path.name)
@@ -279,7 +346,7 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
             "world_size": ctx.world_size, "per_rank_batch_size": local_batch,
             "sync_bn": bool(ctx.distributed and cfg.dist.sync_bn),
             "loss_history": history, "final_loss": history[-1] if history else None,
-            "time_s": time.perf_counter() - t_start, "resumed_from": resumed_from,
+            "time_s": time.perf_counter() - t_start, "resumed_from": resumed.record,
             "skipped_frames": skipped,
             "speed": {**speed.as_dict(), **({"bf16_auto": bf16_auto} if bf16_auto else {})}, **thru.as_dict()}
 
@@ -420,15 +487,10 @@ def _finish_curve(cfg: DictConfig, lc: LearningCurve, record: dict[str, Any], mo
     if s.every is None:
         return {"curve": None, "best": None, "stop": stop}
     if not lc.evaluated(epochs):
-        losses = lc.parts_history[-1] if len(lc.parts_history) == len(tr["loss_history"]) \
-            else {"loss": tr["final_loss"]}
         lc.clock.eval_wall_s += eval_s
-        point = make_point(epochs, tr["iterations"], lc.clock, losses, record, s.key, eval_s)
-        if lc.add(point):
-            ckpt.save_best(run_dir / "checkpoints", {"model": model.state_dict(), "meta": {
-                "model": cfg.model.name, "seed": cfg.seed, "config_key": record["config_key"]}},
-                {"epoch": epochs, "step": tr["iterations"], "metric": s.key.name, "value": point["metric"],
-                 "interval": point["metric_interval"]})
+        meta = {"model": cfg.model.name, "seed": cfg.seed, "config_key": record["config_key"]}
+        _add_point(lc, epochs, tr["iterations"], _epoch_losses(lc, tr["loss_history"], epochs), record, eval_s,
+                   run_dir / "checkpoints", lambda: {"model": model.state_dict(), "meta": meta})
     verdict = lc.verdict()
     stop.update(plateau_reached=verdict.reached, detail=verdict.detail)
     best = lc.best()
