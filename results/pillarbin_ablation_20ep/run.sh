@@ -1,0 +1,25 @@
+#!/bin/sh
+# Pillar-Bin's Table-5 choices at the leaderboard's 20-epoch recipe (issue 12, item 4), on the
+# default synthetic set, with the z loss weight 2.0 (the head's default since 2026-12-24): each
+# choice changed alone around the head's defaults (bin_width 0.2 m, search_range 0.6 m, bin_yaw
+# 15 deg, templates on; configs/model/head/bin.yaml), seeds 0-2. The default row is not retrained:
+# its three 20-epoch runs are those of ../pillarbin_z_weight/ (the same configuration, the weight
+# then given on the command line), copied into runs/ (metrics, curves, logs; no checkpoints).
+# Run from the repository root: two queues side by side, one torch thread a run, seed 0 of every
+# change first; resume=true makes a rerun skip what is done and continue what was interrupted.
+R=results/pillarbin_ablation_20ep
+COMMON="model=pillarbin_cpu train=cpu eval.every=2 train.until_plateau=true train.max_epochs=20 threads=1 train.progress=false results_dir=$R resume=true"
+(
+  for s in 0 1 2; do
+    python -m bench.train $COMMON seed=$s model.head.search_range=1.0
+    python -m bench.train $COMMON seed=$s model.head.templates=false
+  done
+) >> $R/queue_a.log 2>&1 &
+(
+  for s in 0 1 2; do
+    python -m bench.train $COMMON seed=$s model.head.bin_width=0.4
+    python -m bench.train $COMMON seed=$s model.head.bin_yaw=30
+  done
+) >> $R/queue_b.log 2>&1 &
+wait
+python -m bench.leaderboard results_dir=$R

@@ -1,0 +1,11 @@
+- model=pillarbin_cpu
+- seed=1
+- train=cpu
+- model.head.loss_weights.z=2.0
+- eval.every=2
+- train.until_plateau=true
+- train.max_epochs=20
+- threads=1
+- train.progress=false
+- results_dir=results/pillarbin_z_weight
+- resume=true
