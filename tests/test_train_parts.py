@@ -214,3 +214,32 @@ def test_a_committed_command_with_train_cpu_gives_its_runs_config_key() -> None:
         api.compose("train", [*rec["overrides"], *extra]), resolve=True))
     assert key("train=cpu") == rec["config_key"]
     assert key() != rec["config_key"]   # today's default preset is another recipe
+
+
+def test_resume_refuses_a_checkpoint_of_another_configuration_or_seed(tmp_path: Path) -> None:
+    from omegaconf import OmegaConf
+
+    from bench import distributed as D
+    from bench.loop.curve import LearningCurve, MetricKey, Settings
+    from bench.loop.run import _Optimization, _restore
+
+    cfg = OmegaConf.create({"resume": True, "seed": 1, "eval": {"every": None}, "train": {
+        "lr": 1e-3, "weight_decay": 0.01, "betas": [0.9, 0.99], "pct_start": 0.4, "div_factor": 10,
+        "final_div_factor": 100, "moms": [0.95, 0.85], "amp": False, "amp_dtype": "float16"}})
+    model = ToyDetector()
+    opt = _Optimization.build(cfg.train, model, total_steps=4, device="cpu")
+    lc = LearningCurve(Settings(None, MetricKey("Car", "3d", "R40", "moderate"), False, 2, 3, 0.0))
+    saved = ckpt.save(tmp_path, {"model": model.state_dict(), "optimizer": opt.optimizer.state_dict(),
+                                 "scheduler": opt.scheduler.state_dict(), "rng": None, "curve": lc.state(),
+                                 "meta": {"config_key": "key-a", "seed": 1}}, ckpt.Position(1, 0, 2))
+    state = ckpt.load(saved)
+    ctx = D.DistContext(device="cpu")
+    with pytest.raises(RuntimeError, match="another configuration.*key key-a, seed 1.*this run: key-b, seed 1"):
+        _restore(state, saved, cfg, "key-b", model, opt, lc, ctx)
+    cfg.seed = 2
+    with pytest.raises(RuntimeError, match=r"epoch_001\.pt was written by another configuration"):
+        _restore(state, saved, cfg, "key-a", model, opt, lc, ctx)
+    cfg.seed = 1
+    resumed = _restore(state, saved, cfg, "key-a", model, opt, lc, ctx)
+    assert (resumed.pos.epoch, resumed.pos.step, resumed.rng) == (1, 2, None)   # an epoch boundary: no RNG
+    assert resumed.record == {"epoch": 1, "batch": 0, "step": 2, "file": "epoch_001.pt"}
