@@ -154,3 +154,13 @@ python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
 python -m bench.train model=pv_rcnn_pp_cpu seed=0 train=cpu $LONG resume=true &
 python -m bench.train model=pv_rcnn_pp_cpu seed=1 train=cpu $LONG resume=true &
 wait
+# 2026-12-24 10:03 UTC (at c303263): the same two continued from epoch 4, side by side (9.3 min
+# an epoch: the host stepped slower than in the morning). Seed 1 was stopped with SIGTERM at 11:05
+# in epoch 9 so that seed 0 might reach its cap within the session; alone seed 0 stepped hardly
+# faster (7.9-8.3 min an epoch), so seed 1 was resumed beside it at 11:46. Both were stopped with
+# SIGTERM before the session's end (checkpoints kept, status "interrupted"): the same commands
+# continue them (resume=true); then seed 2.
+python -m bench.train model=pv_rcnn_pp_cpu seed=0 train=cpu $LONG resume=true
+python -m bench.train model=pv_rcnn_pp_cpu seed=1 train=cpu $LONG resume=true
+python -m bench.train model=pv_rcnn_pp_cpu seed=2 train=cpu $LONG resume=true
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
