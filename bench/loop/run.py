@@ -222,7 +222,7 @@ def _add_point(lc: LearningCurve, epochs_done: int, step: int, losses: dict[str,
     return point
 
 
-def _mean_over_ranks(res: engine.EpochResult, ctx: D.DistContext) -> None:
+def _global_batch_losses(res: engine.EpochResult, ctx: D.DistContext) -> None:
     """Under DDP: the global batch's loss terms in ``res`` (each rank saw its share only)."""
     if ctx.distributed:
         res.sums = D.mean_over_ranks(res.sums, ctx)
@@ -323,7 +323,7 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
         thru.add(res.frames * ctx.world_size, res.seconds, res.data_wait_s)
         lc.clock.train_wall_s += time.perf_counter() - wall0
         lc.clock.train_cpu_s += D.mean_over_ranks({"cpu": cpu_seconds() - cpu0}, ctx)["cpu"] * ctx.world_size
-        _mean_over_ranks(res, ctx)
+        _global_batch_losses(res, ctx)
         if res.stopped:
             path = saver.save(ckpt.Position(epoch, res.batches_done, step), res.sums)
             raise Interrupted(stop.signum or 2, str(path))
