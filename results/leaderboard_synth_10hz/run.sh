@@ -164,3 +164,12 @@ python -m bench.train model=pv_rcnn_pp_cpu seed=0 train=cpu $LONG resume=true
 python -m bench.train model=pv_rcnn_pp_cpu seed=1 train=cpu $LONG resume=true
 python -m bench.train model=pv_rcnn_pp_cpu seed=2 train=cpu $LONG resume=true
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-24 13:01 UTC (at 6b24b63): seed 0 continued from epoch 19 (finished 13:15, 93.19) and
+# seed 1 from epoch 15 (finished 13:57, 95.92) side by side, one thread each, 7.6-10.4 min an
+# epoch; seed 2 from scratch from 13:15 on the first core, beside the Pillar-Bin ablation's runs
+# (../pillarbin_ablation_20ep/run.sh) on the second; the leaderboard rebuilt after seed 1.
+python -m bench.train model=pv_rcnn_pp_cpu seed=0 train=cpu $LONG resume=true && \
+    python -m bench.train model=pv_rcnn_pp_cpu seed=2 train=cpu $LONG resume=true &
+python -m bench.train model=pv_rcnn_pp_cpu seed=1 train=cpu $LONG resume=true
+wait
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
