@@ -203,67 +203,90 @@ def train_one_epoch(model: nn.Module, loader: Iterable, optimizer: torch.optim.O
     loss_fn = loss_fn or model.loss
     if resume_rng is not None:
         seeding.set_rng_state(resume_rng)
-    sums = dict(sums or {})
-    done, frames, t0 = start_batch, 0, time.perf_counter()
-    t_step = t0
+    tally = _Tally(dict(sums or {}), start_batch)
+    t0 = t_step = time.perf_counter()
     bar = progress_bar(total=num_batches, initial=start_batch, desc=desc, disable=not progress, unit="it",
-               dynamic_ncols=True, leave=False)
-    stopped = False
-    batches = iter(loader)
-    wait = 0.0
+                       dynamic_ncols=True, leave=False)
+    stopped, batches = False, iter(loader)
     try:
-        while done < num_batches:
+        while tally.done < num_batches:
             tw = time.perf_counter()
-            try:
-                batch = next(batches)
-            except StopIteration:
+            batch, stopped = _next_batch(batches, stop, tally.done)
+            if batch is None:
                 break
-            except Exception:
-                if stop is not None and stop.requested:
-                    # The stop signal also reached the loader (e.g. a worker killed with the
-                    # process group): the weights are those of the last finished step, so stop
-                    # cleanly and let the caller checkpoint them.
-                    log.warning("data loader failed after a stop request; stopping at batch %d", done)
-                    stopped = True
-                    break
-                raise
             batch = batch.to(device)
-            wait += time.perf_counter() - tw
+            tally.data_wait_s += time.perf_counter() - tw
             with _autocast(device, amp, amp_dtype):
                 losses = loss_fn(*loss_inputs(model, batch))
-            loss = losses["loss"]
-            value = float(loss.detach())
-            if not math.isfinite(value):
-                terms = {k: float(v.detach()) for k, v in losses.items()}
-                raise NonFiniteLoss(f"loss is {value} at iteration {step + 1} (epoch {epoch + 1}, "
-                                    f"batch {done + 1}); loss terms {terms}")
+            terms = _finite_terms(losses, f"iteration {step + 1} (epoch {epoch + 1}, batch {tally.done + 1})")
             optimizer.zero_grad(set_to_none=True)
             lr = optimizer.param_groups[0]["lr"]                 # the rate this step used
-            grad_norm = _backward_step(loss, model, optimizer, scaler, grad_clip, want_norm=on_step is not None)
+            grad_norm = _backward_step(losses["loss"], model, optimizer, scaler, grad_clip,
+                                       want_norm=on_step is not None)
             if scheduler is not None:
                 scheduler.step()
             step += 1
-            done += 1
-            frames += len(batch)
-            terms = {k: float(v.detach()) for k, v in losses.items()}
-            for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + v
+            tally.add(terms, len(batch))
             if on_step is not None:
                 now = time.perf_counter()
                 on_step(step, terms, lr, grad_norm, len(batch), now - t_step)
                 t_step = now
-            bar.set_postfix(loss=f"{value:.3f}", avg=f"{sums['loss'] / done:.3f}",
+            bar.set_postfix(loss=f"{terms['loss']:.3f}", avg=f"{tally.sums['loss'] / tally.done:.3f}",
                             lr=f"{optimizer.param_groups[0]['lr']:.2e}", refresh=False)
             bar.update(1)
-            if stop is not None and stop.requested and done < num_batches:
+            if stop is not None and stop.requested and tally.done < num_batches:
                 stopped = True
                 break
     finally:
         bar.close()
-    n = max(1, done)
-    return EpochResult(mean_loss=sums.get("loss", float("nan")) / n, batches_done=done, step=step, stopped=stopped,
-                       parts={k: v / n for k, v in sums.items()}, seconds=time.perf_counter() - t0, frames=frames,
-                       sums=sums, data_wait_s=wait)
+    return tally.result(step, stopped, time.perf_counter() - t0)
+
+
+@dataclass
+class _Tally:
+    """One epoch's running loss-term sums, counting on from a mid-epoch resume's ``done`` batches."""
+
+    sums: dict[str, float]
+    done: int
+    frames: int = 0
+    data_wait_s: float = 0.0
+
+    def add(self, terms: dict[str, float], frames: int) -> None:
+        self.done += 1
+        self.frames += frames
+        for k, v in terms.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+
+    def result(self, step: int, stopped: bool, seconds: float) -> EpochResult:
+        n = max(1, self.done)
+        return EpochResult(mean_loss=self.sums.get("loss", float("nan")) / n, batches_done=self.done, step=step,
+                           stopped=stopped, parts={k: v / n for k, v in self.sums.items()}, seconds=seconds,
+                           frames=self.frames, sums=self.sums, data_wait_s=self.data_wait_s)
+
+
+def _next_batch(batches: Iterator[Batch], stop: StopRequest | None, done: int) -> tuple[Batch | None, bool]:
+    """The loader's next batch, or ``(None, stopped)`` at its end or after a stop request."""
+    try:
+        return next(batches), False
+    except StopIteration:
+        return None, False
+    except Exception:
+        if stop is not None and stop.requested:
+            # The stop signal also reached the loader (e.g. a worker killed with the process
+            # group): the weights are those of the last finished step, so stop cleanly and let
+            # the caller checkpoint them.
+            log.warning("data loader failed after a stop request; stopping at batch %d", done)
+            return None, True
+        raise
+
+
+def _finite_terms(losses: dict[str, Tensor], where: str) -> dict[str, float]:
+    """The loss terms as floats; :class:`NonFiniteLoss` naming ``where`` if the total is NaN/inf
+    (raised before the step, so the bad loss never touches the weights)."""
+    terms = {k: float(v.detach()) for k, v in losses.items()}
+    if not math.isfinite(terms["loss"]):
+        raise NonFiniteLoss(f"loss is {terms['loss']} at {where}; loss terms {terms}")
+    return terms
 
 
 def loss_inputs(model: nn.Module, batch: Batch) -> tuple[list[Tensor], ...]:

@@ -230,6 +230,110 @@ def _global_batch_losses(res: engine.EpochResult, ctx: D.DistContext) -> None:
         res.mean_loss = res.parts.get("loss", float("nan"))
 
 
+@dataclass
+class _Epochs:
+    """A run's fixed training parts (speed options applied, optimizer built); :meth:`train` runs
+    one epoch of them and books its time on the curve's clock."""
+
+    cfg: DictConfig
+    model: torch.nn.Module
+    train_ds: Any
+    device: str
+    ctx: D.DistContext
+    stop: StopRequest
+    on_step: Callable[..., None] | None
+    speed: train_speed.SpeedOptions
+    bf16_auto: dict[str, Any] | None
+    loss_fn: Callable[..., Any]
+    local_batch: int
+    per_epoch: int
+    cap: int
+    opt: _Optimization
+
+    @classmethod
+    def build(cls, cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ctx: D.DistContext,
+              stop: StopRequest, on_step: Callable[..., None] | None, state: dict[str, Any] | None,
+              cap: int) -> _Epochs:
+        """Raises ValueError when the train split holds no full batch."""
+        t = cfg.train
+        local_batch = per_rank_batch(int(t.batch_size), ctx)
+        speed, bf16_auto = _speed_options(train_speed.SpeedOptions.from_config(t.get("speed")), state, model,
+                                          train_ds, local_batch, int(cfg.seed), device, ctx)
+        speed = train_speed.apply(model, speed, device)
+        per_epoch = engine.batches_per_epoch(len(train_ds), t.batch_size, t.drop_last, t.max_batches_per_epoch)
+        if per_epoch < 1:
+            raise ValueError(f"the train split ({cfg.dataset.train_split}) has {len(train_ds)} frames: no full batch "
+                             f"of train.batch_size={t.batch_size} (drop_last={t.drop_last}); lower the batch size")
+        return cls(cfg, model, train_ds, device, ctx, stop, on_step, speed, bf16_auto, D.wrap_ddp(model, ctx),
+                   local_batch, per_epoch, cap, _Optimization.build(t, model, cap * per_epoch, device))
+
+    def train(self, epoch: int, step: int, start_batch: int, resumed: _Resumed,
+              clock: C.Clock) -> engine.EpochResult:
+        """Epoch ``epoch`` (0-based) from batch ``start_batch``: its own seed and sample order, the
+        resumed RNG and loss sums when it continues an interrupted epoch."""
+        t, ctx, opt = self.cfg.train, self.ctx, self.opt
+        seeding.seed_everything(seeding.epoch_seed(self.cfg.seed, epoch))
+        loader = engine.make_loader(self.train_ds, self.local_batch, shuffle=True, num_workers=t.num_workers,
+                                    seed=self.cfg.seed, epoch=epoch, start_batch=start_batch, drop_last=t.drop_last,
+                                    rank=ctx.rank, world_size=ctx.world_size)
+        wall0, cpu0 = time.perf_counter(), cpu_seconds()
+        res = engine.train_one_epoch(
+            self.model, loader, opt.optimizer, opt.scheduler, device=self.device, epoch=epoch,
+            num_batches=self.per_epoch, step=step, start_batch=start_batch,
+            resume_rng=resumed.rng if start_batch else None, grad_clip=t.grad_clip, amp=opt.use_amp,
+            amp_dtype=opt.amp_dtype, scaler=opt.scaler, stop=self.stop, progress=t.progress and ctx.is_main,
+            sums=resumed.sums if start_batch else None, loss_fn=self.loss_fn, on_step=self.on_step,
+            desc=f"epoch {epoch + 1}/{self.cap}")
+        clock.train_wall_s += time.perf_counter() - wall0
+        clock.train_cpu_s += D.mean_over_ranks({"cpu": cpu_seconds() - cpu0}, ctx)["cpu"] * ctx.world_size
+        _global_batch_losses(res, ctx)
+        return res
+
+
+@dataclass
+class _CurveScorer:
+    """Scores the val split during training: a point on the curve, the best checkpoint, ``publish``."""
+
+    score: Callable[[], dict[str, Any] | None]
+    lc: LearningCurve
+    history: list[float]
+    ckpt_dir: Path
+    best_state: Callable[[], dict[str, Any]]
+    publish: Callable[[LearningCurve], None] | None
+    ctx: D.DistContext
+
+    def __call__(self, epochs_done: int, step: int) -> bool:
+        """Score and add the point; True, on every rank, when ``until_plateau`` and the curve has
+        reached a plateau. Every rank calls it."""
+        lc, t0 = self.lc, time.perf_counter()
+        scored = self.score()
+        lc.clock.eval_wall_s += time.perf_counter() - t0
+        reached = False
+        if self.ctx.is_main:
+            point = _add_point(lc, epochs_done, step, _epoch_losses(lc, self.history, epochs_done), scored,
+                               time.perf_counter() - t0, self.ckpt_dir, self.best_state)
+            verdict = lc.verdict()
+            log.info("epoch %d: %s = %.2f; %s", epochs_done, lc.settings.key.name, point["metric"], verdict.detail)
+            if self.publish is not None:
+                self.publish(lc)
+            reached = lc.settings.until_plateau and verdict.reached is True
+        return D.broadcast_flag(reached, self.ctx)
+
+    def on_resume(self, pos: ckpt.Position) -> bool:
+        """At a resume from an epoch's end: the evaluation that checkpoint missed, or, for a run
+        that had stopped at a plateau, True again."""
+        if pos.batch != 0 or pos.epoch == 0:
+            return False
+        # An epoch's checkpoint is written before its evaluation: one that did not finish is done
+        # now (same weights, same result).
+        lc, at_plateau = self.lc, False
+        if lc.settings.due(pos.epoch) and not lc.evaluated(pos.epoch):
+            at_plateau = self(pos.epoch, pos.step)
+        elif lc.settings.until_plateau and self.ctx.is_main:
+            at_plateau = lc.verdict().reached is True
+        return D.broadcast_flag(at_plateau, self.ctx)
+
+
 def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckpt_dir: Path,
         config_key: str, stop: StopRequest, ctx: D.DistContext | None = None,
         score: Callable[[], dict[str, Any] | None] | None = None, curve: LearningCurve | None = None,
@@ -253,77 +357,27 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
     DDP; only the main rank writes checkpoints, and every rank resumes from them.
     """
     ctx = ctx or D.DistContext(device=device)
-    t = cfg.train
     lc = curve if curve is not None else LearningCurve(CurveSettings.from_config(cfg))
-    cap = lc.settings.max_epochs
-    local_batch = per_rank_batch(int(t.batch_size), ctx)
     latest = ckpt.latest(ckpt_dir) if cfg.resume else None
     state = ckpt.load(latest) if latest is not None else None
     if cfg.resume and state is None:
         log.info("resume=true but %s holds no checkpoint: starting fresh", ckpt_dir)
-    speed, bf16_auto = _speed_options(train_speed.SpeedOptions.from_config(t.get("speed")), state, model, train_ds,
-                                      local_batch, int(cfg.seed), device, ctx)
-    speed = train_speed.apply(model, speed, device)
-    loss_fn = D.wrap_ddp(model, ctx)
-    per_epoch = engine.batches_per_epoch(len(train_ds), t.batch_size, t.drop_last, t.max_batches_per_epoch)
-    if per_epoch < 1:
-        raise ValueError(f"the train split ({cfg.dataset.train_split}) has {len(train_ds)} frames: no full batch of "
-                         f"train.batch_size={t.batch_size} (drop_last={t.drop_last}); lower the batch size")
-    opt = _Optimization.build(t, model, cap * per_epoch, device)
-    resumed = _restore(state, latest, cfg, config_key, model, opt, lc, ctx)
+    run = _Epochs.build(cfg, model, train_ds, device, ctx, stop, on_step, state, lc.settings.max_epochs)
+    resumed = _restore(state, latest, cfg, config_key, model, run.opt, lc, ctx)
     pos, history = resumed.pos, resumed.history
-    meta = {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key, "speed": speed.as_dict()}
-    saver = _Checkpointer(ckpt_dir, int(t.keep_checkpoints), model, opt, lc, history, meta, ctx)
-
-    def evaluate_now(epochs_done: int, step: int) -> bool:
-        """Score the val split and add the point (best checkpoint, publish); True, on every rank,
-        when ``until_plateau`` and the curve has reached a plateau."""
-        t0 = time.perf_counter()
-        scored = score()
-        lc.clock.eval_wall_s += time.perf_counter() - t0
-        reached = False
-        if ctx.is_main:
-            point = _add_point(lc, epochs_done, step, _epoch_losses(lc, history, epochs_done), scored,
-                               time.perf_counter() - t0, ckpt_dir, lambda: {"model": model.state_dict(), "meta": meta})
-            verdict = lc.verdict()
-            log.info("epoch %d: %s = %.2f; %s", epochs_done, lc.settings.key.name, point["metric"], verdict.detail)
-            if publish is not None:
-                publish(lc)
-            reached = lc.settings.until_plateau and verdict.reached is True
-        return D.broadcast_flag(reached, ctx)
-
-    t_start, step = time.perf_counter(), pos.step
-    at_plateau = False
-    if score is not None and pos.batch == 0 and pos.epoch > 0:
-        # An epoch's checkpoint is written before its evaluation: one that did not finish is done
-        # now (same weights, same result); a run that had stopped at a plateau stops again.
-        if lc.settings.due(pos.epoch) and not lc.evaluated(pos.epoch):
-            at_plateau = evaluate_now(pos.epoch, step)
-        elif lc.settings.until_plateau and ctx.is_main:
-            at_plateau = lc.verdict().reached is True
-        at_plateau = D.broadcast_flag(at_plateau, ctx)
-    epochs_done = pos.epoch
+    meta = {"model": cfg.model.name, "seed": cfg.seed, "config_key": config_key, "speed": run.speed.as_dict()}
+    saver = _Checkpointer(ckpt_dir, int(cfg.train.keep_checkpoints), model, run.opt, lc, history, meta, ctx)
+    scorer = None if score is None else _CurveScorer(score, lc, history, ckpt_dir,
+                                                     lambda: {"model": model.state_dict(), "meta": meta}, publish, ctx)
+    t_start, step, epochs_done = time.perf_counter(), pos.step, pos.epoch
+    at_plateau = scorer.on_resume(pos) if scorer is not None else False
     thru = train_speed.Throughput()
-    for epoch in range(pos.epoch, cap):
+    for epoch in range(pos.epoch, run.cap):
         if at_plateau:
             break
-        start_batch = pos.batch if epoch == pos.epoch else 0
-        seeding.seed_everything(seeding.epoch_seed(cfg.seed, epoch))
-        loader = engine.make_loader(train_ds, local_batch, shuffle=True, num_workers=t.num_workers,
-                                    seed=cfg.seed, epoch=epoch, start_batch=start_batch, drop_last=t.drop_last,
-                                    rank=ctx.rank, world_size=ctx.world_size)
-        wall0, cpu0 = time.perf_counter(), cpu_seconds()
-        res = engine.train_one_epoch(
-            model, loader, opt.optimizer, opt.scheduler, device=device, epoch=epoch, num_batches=per_epoch,
-            step=step, start_batch=start_batch, resume_rng=resumed.rng if start_batch else None,
-            grad_clip=t.grad_clip, amp=opt.use_amp, amp_dtype=opt.amp_dtype, scaler=opt.scaler, stop=stop,
-            progress=t.progress and ctx.is_main, sums=resumed.sums if start_batch else None, loss_fn=loss_fn,
-            on_step=on_step, desc=f"epoch {epoch + 1}/{cap}")
+        res = run.train(epoch, step, pos.batch if epoch == pos.epoch else 0, resumed, lc.clock)
         step = res.step
         thru.add(res.frames * ctx.world_size, res.seconds, res.data_wait_s)
-        lc.clock.train_wall_s += time.perf_counter() - wall0
-        lc.clock.train_cpu_s += D.mean_over_ranks({"cpu": cpu_seconds() - cpu0}, ctx)["cpu"] * ctx.world_size
-        _global_batch_losses(res, ctx)
         if res.stopped:
             path = saver.save(ckpt.Position(epoch, res.batches_done, step), res.sums)
             raise Interrupted(stop.signum or 2, str(path))
@@ -332,23 +386,24 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
         epochs_done = epoch + 1
         path = saver.save(ckpt.Position(epoch + 1, 0, step))
         terms = " ".join(f"{k}={v:.3f}" for k, v in res.parts.items() if k != "loss")
-        log.info("epoch %d/%d: loss %.4f (%s) %.1f frames/s; checkpoint %s", epoch + 1, cap, res.mean_loss,
+        log.info("epoch %d/%d: loss %.4f (%s) %.1f frames/s; checkpoint %s", epoch + 1, run.cap, res.mean_loss,
                  terms, res.frames * ctx.world_size / max(res.seconds, 1e-9), path.name)
         if stop.requested:
             raise Interrupted(stop.signum or 2, str(path))
-        if score is not None and lc.settings.due(epoch + 1):
-            at_plateau = evaluate_now(epoch + 1, step)
+        if scorer is not None and lc.settings.due(epoch + 1):
+            at_plateau = scorer(epoch + 1, step)
     skipped = getattr(train_ds, "skipped", None)
     if skipped and any(skipped.values()):
         log.warning("train split: skipped while reading (counted, see metrics.json train.skipped_frames): %s", skipped)
-    return {"epochs": epochs_done, "max_epochs": cap, "stopped_at_plateau": at_plateau, **lc.clock.as_dict(),
-            "iterations": step, "batch_size": t.batch_size, "iters_per_epoch": per_epoch,
-            "world_size": ctx.world_size, "per_rank_batch_size": local_batch,
+    t = cfg.train
+    return {"epochs": epochs_done, "max_epochs": run.cap, "stopped_at_plateau": at_plateau, **lc.clock.as_dict(),
+            "iterations": step, "batch_size": t.batch_size, "iters_per_epoch": run.per_epoch,
+            "world_size": ctx.world_size, "per_rank_batch_size": run.local_batch,
             "sync_bn": bool(ctx.distributed and cfg.dist.sync_bn),
             "loss_history": history, "final_loss": history[-1] if history else None,
-            "time_s": time.perf_counter() - t_start, "resumed_from": resumed.record,
-            "skipped_frames": skipped,
-            "speed": {**speed.as_dict(), **({"bf16_auto": bf16_auto} if bf16_auto else {})}, **thru.as_dict()}
+            "time_s": time.perf_counter() - t_start, "resumed_from": resumed.record, "skipped_frames": skipped,
+            "speed": {**run.speed.as_dict(), **({"bf16_auto": run.bf16_auto} if run.bf16_auto else {})},
+            **thru.as_dict()}
 
 
 def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = (),
@@ -378,14 +433,8 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
         run_dir.mkdir(parents=True, exist_ok=True)
         if not cfg.resume:
             _clear_previous(run_dir)
-    resolved = OmegaConf.to_container(cfg, resolve=True)
-    key = config_group_key(resolved)
-    command = list(command) if command is not None else ["python", "-m", "bench.train", *overrides]
-    record = metrics.new_record(
-        run_name=cfg.run_name, run_dir=str(run_dir), command=command,
-        overrides=list(overrides), group=group_label(cfg.model.name, cfg.dataset.name, overrides), config_key=key,
-        experiment=experiment, model=cfg.model.name, dataset=cfg.dataset.name, seed=int(cfg.seed), device=None,
-        git=metrics.git_info() if main else None, config=resolved, val_frames=None, fov_dropped_detections=None)
+    record = _new_record(cfg, run_dir, overrides, experiment, command, main)
+    key = record["config_key"]
     out = run_dir / "metrics.json"
     write = (lambda: metrics.write(out, record)) if main else (lambda: None)
     write()
@@ -399,11 +448,7 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
         seeding.seed_everything(int(cfg.seed))
         seeding.make_deterministic(device)
         stack.enter_context(raw_stop)
-        lc = LearningCurve(CurveSettings.from_config(cfg))  # its keys fail here, before any work
-        segmentation = is_segmentation(cfg.model)
-        if segmentation and lc.settings.every:
-            raise ValueError(f"eval.every={lc.settings.every} scores detection AP during training; a segmentation "
-                             f"model (model={cfg.model.name}) is scored once, at the end: set eval.every=null")
+        lc = _learning_curve(cfg)  # its keys fail here, before any work
         train_ds, val_ds = _build_datasets(cfg, ctx)
         model = build_detector(cfg.model)
         if ctx.distributed and cfg.dist.sync_bn:
@@ -426,19 +471,7 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
         record["memory"] = {"train": train_mem.as_dict(), "inference": None}
         write()
         model = D.revert_sync_batchnorm(model)  # evaluation and timing use the plain layers
-        t_eval = time.perf_counter()
-        evaluate = evaluate_segmenter if segmentation else evaluate_detector   # IoU / mIoU instead of AP
-        ev = evaluate(cfg, model, val_ds, device, run_dir, stop, ctx)
-        if ev is not None and tb is not None and not segmentation:
-            tb.on_evaluation(record["train"]["iterations"], ev["ap"], ev["recall"])
-        if ev is not None:
-            record["memory"]["inference"] = ev.pop("inference_memory")
-            # Per split: NaN/inf points dropped and empty clouds, in train and in val alike.
-            record["skipped_frames"] = {"train": record["train"].get("skipped_frames"),
-                                        "val": ev.pop("val_skipped_frames")}
-            record.update(ev)
-            record["artifacts"]["checkpoint"] = str(ckpt.latest(ckpt_dir).relative_to(run_dir))
-            record.update(_finish_curve(cfg, lc, record, model, run_dir, time.perf_counter() - t_eval))
+        _final_evaluation(cfg, model, val_ds, device, run_dir, stop, ctx, lc, record, tb)
         record["status"] = "completed"
     except Interrupted as e:
         record["status"], record["error"] = "interrupted", metrics.error_block(e)
@@ -455,6 +488,50 @@ def _train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str]
         stack.close()
         D.shutdown()
     return record
+
+
+def _new_record(cfg: DictConfig, run_dir: Path, overrides: Sequence[str], experiment: str | None,
+                command: Sequence[str] | None, main: bool) -> dict[str, Any]:
+    """The run's metrics.json record as it starts: the command, the resolved config and its key."""
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    command = list(command) if command is not None else ["python", "-m", "bench.train", *overrides]
+    return metrics.new_record(
+        run_name=cfg.run_name, run_dir=str(run_dir), command=command, overrides=list(overrides),
+        group=group_label(cfg.model.name, cfg.dataset.name, overrides), config_key=config_group_key(resolved),
+        experiment=experiment, model=cfg.model.name, dataset=cfg.dataset.name, seed=int(cfg.seed), device=None,
+        git=metrics.git_info() if main else None, config=resolved, val_frames=None, fov_dropped_detections=None)
+
+
+def _learning_curve(cfg: DictConfig) -> LearningCurve:
+    """The run's (empty) learning curve; ValueError for a bad ``eval`` key, or ``eval.every`` on a
+    segmentation network (scored once, at the end, by IoU: it has no AP to follow)."""
+    lc = LearningCurve(CurveSettings.from_config(cfg))
+    if is_segmentation(cfg.model) and lc.settings.every:
+        raise ValueError(f"eval.every={lc.settings.every} scores detection AP during training; a segmentation "
+                         f"model (model={cfg.model.name}) is scored once, at the end: set eval.every=null")
+    return lc
+
+
+def _final_evaluation(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, device: str, run_dir: Path,
+                      stop: StopRequest, ctx: D.DistContext, lc: LearningCurve, record: dict[str, Any],
+                      tb: Any) -> None:
+    """The trained model on the val split (AP, or IoU / mIoU for a segmentation network), into
+    ``record``: inference memory, skipped frames, the last checkpoint, the curve's final point.
+    Only the main rank's evaluation returns a result; the others leave ``record`` as it is."""
+    t_eval = time.perf_counter()
+    segmentation = is_segmentation(cfg.model)
+    evaluate = evaluate_segmenter if segmentation else evaluate_detector
+    ev = evaluate(cfg, model, val_ds, device, run_dir, stop, ctx)
+    if ev is None:
+        return
+    if tb is not None and not segmentation:
+        tb.on_evaluation(record["train"]["iterations"], ev["ap"], ev["recall"])
+    record["memory"]["inference"] = ev.pop("inference_memory")
+    # Per split: NaN/inf points dropped and empty clouds, in train and in val alike.
+    record["skipped_frames"] = {"train": record["train"].get("skipped_frames"), "val": ev.pop("val_skipped_frames")}
+    record.update(ev)
+    record["artifacts"]["checkpoint"] = str(ckpt.latest(run_dir / "checkpoints").relative_to(run_dir))
+    record.update(_finish_curve(cfg, lc, record, model, run_dir, time.perf_counter() - t_eval))
 
 
 def _write_curve_files(cfg: DictConfig, lc: LearningCurve, run_dir: Path) -> dict[str, str]:
