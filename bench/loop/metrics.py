@@ -15,7 +15,8 @@ half-written file and a killed run is visibly not completed. Top-level keys::
     experiment      the experiment= choice or null
     model, dataset  model.name, dataset.name
     seed, device    int, "cpu" | "cuda[:i]"
-    git             {"commit": str | null, "dirty": bool | null}
+    git             {"commit": str | null, "dirty": bool | null (tracked files changed outside
+                    results/), "dirty_paths": up to 20 of them}
     started_at, finished_at   ISO-8601 UTC;  wall_time_s
     config          the fully resolved Hydra config
     train           {"epochs", "iterations", "batch_size", "iters_per_epoch", "loss_history"
@@ -104,17 +105,25 @@ def utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
+# The harness's own output: a run rewrites files committed under results/ (its metrics.json,
+# curves) while it trains, so changes there do not make the code that ran differ from its commit.
+_NOT_CODE = ":(exclude)results"
+
+
 def git_info(repo: Path | None = None) -> dict[str, Any]:
-    """Commit and dirtiness of the repo holding this package (None when git is unavailable)."""
+    """Commit of the repo holding this package and whether its code differs from it: ``dirty``
+    counts tracked files changed outside ``results/``, ``dirty_paths`` names up to 20 of them
+    (all None when git is unavailable)."""
     repo = repo or Path(__file__).resolve().parents[2]
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True,
                                 timeout=10, check=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo,
-                                    capture_output=True, text=True, timeout=10, check=True).stdout.strip())
-        return {"commit": commit, "dirty": dirty}
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", _NOT_CODE],
+                                cwd=repo, capture_output=True, text=True, timeout=10, check=True).stdout
+        paths = [line[3:] for line in status.splitlines() if line.strip()]
+        return {"commit": commit, "dirty": bool(paths), "dirty_paths": paths[:20]}
     except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
+        return {"commit": None, "dirty": None, "dirty_paths": None}
 
 
 def new_record(**fields: Any) -> dict[str, Any]:
