@@ -198,41 +198,12 @@ def build_sequence(cfg: SequenceConfig, seed: int, out_dir: str | Path, name: st
     static = static_clutter(path, rng, (max(0.0, cfg.start_s - 10.0), length), mount, cfg.clutter_density)
 
     root = Path(out_dir)
-    for d in ("velodyne", "label_2", "calib"):
-        (root / "training" / d).mkdir(parents=True, exist_ok=True)
-    (root / "ImageSets").mkdir(parents=True, exist_ok=True)
-    calib = kitti_calib()
-    calib_text = calib.to_text()
-    T = cfg.num_frames
-    leader_local = np.full((T, 3), np.nan)
-    leader_box = np.full((T, 7), np.nan)
-    occ = np.full(T, np.nan)
-    npts = np.zeros(T, dtype=np.int64)
-    cars, vans = [], []
-    ids = [f"{i:06d}" for i in range(T)]
-    for i in range(T):  # frames are sequential in time; each is one vectorized cast
-        scene, index = frame_scene(actors, static, follower[i], i, mount, sensor.max_range)
-        scan = cast(scene, sensor, np.random.default_rng([int(seed), 1000 + i]))
-        li = index["leader"]
-        leader_box[i] = scene.objects[li].box
-        lb = leader_box[i]
-        leader_local[i] = [lb[0], lb[1], lb[6]]
-        frac = scan.occluded_fraction
-        occ[i] = frac[li]
-        npts[i] = int((scan.hit == li).sum())
-        for _k, o in enumerate(scene.objects):
-            if o.cls == "Car":
-                cars.append(np.concatenate([[i], o.box]))
-            elif o.cls == "Van":
-                vans.append(np.concatenate([[i], o.box]))
-        labels, _ = label_objects_indexed(scene, scan, calib, IMAGE_SIZE)
-        write_points(root / "training" / "velodyne" / f"{ids[i]}.bin", scan.points)
-        write_label(root / "training" / "label_2" / f"{ids[i]}.txt", labels)
-        (root / "training" / "calib" / f"{ids[i]}.txt").write_text(calib_text)
-    occluded = np.nan_to_num(occ, nan=1.0) >= cfg.occluded_fraction
+    ids = [f"{i:06d}" for i in range(cfg.num_frames)]
+    fr = _write_frames(root, ids, actors, static, follower, sensor, int(seed))
+    occluded = np.nan_to_num(fr.occluded_fraction, nan=1.0) >= cfg.occluded_fraction
     truth = SequenceTruth(t, follower, np.stack([a.poses for a in actors if a.role == "leader"])[0], ego.estimate,
-                          leader_local, leader_box, occ, npts, occluded,
-                          np.array(cars).reshape(-1, 8), np.array(vans).reshape(-1, 8))
+                          fr.leader_box[:, [0, 1, 6]], fr.leader_box, fr.occluded_fraction, fr.leader_points,
+                          occluded, fr.boxes["Car"], fr.boxes["Van"])
     truth.follower[:, 2] = np.arctan2(np.sin(truth.follower[:, 2]), np.cos(truth.follower[:, 2]))
     truth.leader[:, 2] = np.arctan2(np.sin(truth.leader[:, 2]), np.cos(truth.leader[:, 2]))
     np.savez(root / "sequence.npz", **{k: getattr(truth, k) for k in SequenceTruth.__dataclass_fields__})
@@ -244,6 +215,44 @@ def build_sequence(cfg: SequenceConfig, seed: int, out_dir: str | Path, name: st
     (root / "ImageSets" / "val.txt").write_text("".join(f"{f}\n" for f in ids))
     (root / "sequence.json").write_text(json.dumps(meta, indent=2) + "\n")
     return load_sequence(root)
+
+
+@dataclass
+class _Frames:
+    """What the ray caster saw of the leader in each frame, and every Car and Van box."""
+
+    leader_box: np.ndarray          # (T, 7) in the follower's frame
+    occluded_fraction: np.ndarray   # (T,) share of the rays toward the leader that something nearer blocks
+    leader_points: np.ndarray       # (T,) int64, points on the leader
+    boxes: dict[str, np.ndarray]    # "Car" / "Van": (N, 8) rows of (frame, box)
+
+
+def _write_frames(root: Path, ids: Sequence[str], actors: list[Actor], static: Any, follower: np.ndarray,
+                  sensor: Any, seed: int) -> _Frames:
+    """Cast and write frame ``i`` of the drive as ``training/{velodyne,label_2,calib}/ids[i]``."""
+    for d in ("velodyne", "label_2", "calib"):
+        (root / "training" / d).mkdir(parents=True, exist_ok=True)
+    (root / "ImageSets").mkdir(parents=True, exist_ok=True)
+    calib = kitti_calib()
+    calib_text = calib.to_text()
+    T = len(ids)
+    leader_box, occ, npts = np.full((T, 7), np.nan), np.full(T, np.nan), np.zeros(T, dtype=np.int64)
+    rows: dict[str, list[np.ndarray]] = {"Car": [], "Van": []}
+    for i in range(T):  # frames are sequential in time; each is one vectorized cast
+        scene, index = frame_scene(actors, static, follower[i], i, sensor.mount_height, sensor.max_range)
+        scan = cast(scene, sensor, np.random.default_rng([seed, 1000 + i]))
+        li = index["leader"]
+        leader_box[i] = scene.objects[li].box
+        occ[i] = scan.occluded_fraction[li]
+        npts[i] = int((scan.hit == li).sum())
+        for o in scene.objects:
+            if o.cls in rows:
+                rows[o.cls].append(np.concatenate([[i], o.box]))
+        labels, _ = label_objects_indexed(scene, scan, calib, IMAGE_SIZE)
+        write_points(root / "training" / "velodyne" / f"{ids[i]}.bin", scan.points)
+        write_label(root / "training" / "label_2" / f"{ids[i]}.txt", labels)
+        (root / "training" / "calib" / f"{ids[i]}.txt").write_text(calib_text)
+    return _Frames(leader_box, occ, npts, {k: np.array(v).reshape(-1, 8) for k, v in rows.items()})
 
 
 def _jsonable(obj: Any) -> Any:
