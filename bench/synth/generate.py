@@ -128,6 +128,41 @@ def split_frames(num_frames: int, val_fraction: float, seed: int) -> tuple[list[
     return sorted(perm[n_val:].tolist()), sorted(perm[:n_val].tolist())
 
 
+def _scene_config(scene_config: SceneConfig | dict[str, Any] | None) -> SceneConfig:
+    """A :class:`SceneConfig` from itself, a dict of its fields (KeyError naming unknown keys) or None."""
+    if scene_config is None:
+        return SceneConfig()
+    if isinstance(scene_config, SceneConfig):
+        return scene_config
+    unknown = sorted(set(scene_config) - set(SceneConfig.__dataclass_fields__))
+    if unknown:
+        raise KeyError(f"scene_config key(s) {unknown} are not SceneConfig fields; "
+                       f"known: {sorted(SceneConfig.__dataclass_fields__)}")
+    return SceneConfig(**dict(scene_config))
+
+
+def _write_frames(job: _Job, num_frames: int, workers: int | None,
+                  progress: bool) -> list[tuple[int, int, dict[str, int]]]:
+    """:func:`_write_frame` for frames 0..num_frames-1, in this process (``workers=1``) or a spawn
+    pool (None: all cores); the results in completion order."""
+    workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    workers = max(1, min(workers, max(num_frames, 1)))
+    results = []
+    bar = progress_bar(total=num_frames, desc=f"synth {job.sensor.name}", unit="frame", disable=not progress)
+    if workers == 1:                              # in this process: leave its torch threads alone
+        for i in range(num_frames):
+            results.append(_write_frame(job, i))
+            bar.update()
+    else:
+        ctx = mp.get_context("spawn")             # no fork after torch/OpenMP threads exist
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(job,)) as pool:
+            for r in pool.imap_unordered(_worker, range(num_frames), chunksize=4):
+                results.append(r)
+                bar.update()
+    bar.close()
+    return results
+
+
 def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = "hdl64", seed: int = 0,
              workers: int | None = None, val_fraction: float = 0.25, write_images: bool = False,
              scene_config: SceneConfig | dict[str, Any] | None = None,
@@ -154,42 +189,20 @@ def generate(out_dir: str | Path, num_frames: int, sensor: str | SensorPreset = 
     """
     if num_frames < 0:
         raise ValueError(f"num_frames must be >= 0, got {num_frames}")
+    if beam_order not in BEAM_ORDERS:
+        raise ValueError(f"beam_order={beam_order!r}: choose from {BEAM_ORDERS}")
     preset = sensor if isinstance(sensor, SensorPreset) else get_sensor(sensor)
     if sensor_overrides:
         preset = preset.with_overrides(**dict(sensor_overrides))
-    if scene_config is None:
-        scene_config = SceneConfig()
-    elif not isinstance(scene_config, SceneConfig):
-        unknown = sorted(set(scene_config) - set(SceneConfig.__dataclass_fields__))
-        if unknown:
-            raise KeyError(f"scene_config key(s) {unknown} are not SceneConfig fields; "
-                           f"known: {sorted(SceneConfig.__dataclass_fields__)}")
-        scene_config = SceneConfig(**dict(scene_config))
+    scene_config = _scene_config(scene_config)
     root = Path(out_dir)
     dirs = ["velodyne", "label_2", "calib", PLANES_DIR, "labels"] + (["image_2"] if write_images else [])
     for d in dirs:
         (root / "training" / d).mkdir(parents=True, exist_ok=True)
     (root / "ImageSets").mkdir(parents=True, exist_ok=True)
-    if beam_order not in BEAM_ORDERS:
-        raise ValueError(f"beam_order={beam_order!r}: choose from {BEAM_ORDERS}")
     job = _Job(str(root), preset, int(seed), scene_config, int(min_points), float(min_height_px), bool(write_images),
                beam_order)
-
-    workers = (os.cpu_count() or 1) if workers is None else int(workers)
-    workers = max(1, min(workers, max(num_frames, 1)))
-    results = []
-    bar = progress_bar(total=num_frames, desc=f"synth {preset.name}", unit="frame", disable=not progress)
-    if workers == 1:                              # in this process: leave its torch threads alone
-        for i in range(num_frames):
-            results.append(_write_frame(job, i))
-            bar.update()
-    else:
-        ctx = mp.get_context("spawn")             # no fork after torch/OpenMP threads exist
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(job,)) as pool:
-            for r in pool.imap_unordered(_worker, range(num_frames), chunksize=4):
-                results.append(r)
-                bar.update()
-    bar.close()
+    results = _write_frames(job, num_frames, workers, progress)
 
     train, val = split_frames(num_frames, val_fraction, seed)
     for name, ids in (("train", train), ("val", val), ("trainval", list(range(num_frames)))):
