@@ -23,3 +23,11 @@ COMMON="model=pillarbin_cpu train=cpu eval.every=2 train.until_plateau=true trai
 ) >> $R/queue_b.log 2>&1 &
 wait
 python -m bench.leaderboard results_dir=$R
+# 2026-12-24 13:57-15:23 UTC (at cc07a0d, 5c24e20, 357ecd6: the loop's refactor, bit-identical on
+# a smoke run, landed between the first two): one queue on one core, beside PV-RCNN++'s seeds on
+# the other, seed 0 of the changes in the order below; bin_yaw=30 and seeds 1-2 not begun (the
+# same commands, resume=true, go on):
+for o in model.head.search_range=1.0 model.head.templates=false model.head.bin_width=0.4; do
+  python -m bench.train $COMMON seed=0 $o
+done
+python -m bench.leaderboard results_dir=$R
