@@ -212,6 +212,7 @@ def build_sequence(cfg: SequenceConfig, seed: int, out_dir: str | Path, name: st
             "imu_errors": {"gyro_bias_deg_h": float(np.rad2deg(ego.errors.gyro_bias) * 3600),
                            "gyro_scale_ppm": float(ego.errors.gyro_scale * 1e6),
                            "accel_bias_mg": (ego.errors.accel_bias / 9.80665 * 1e3).tolist()}}
+    (root / "ImageSets").mkdir(parents=True, exist_ok=True)
     (root / "ImageSets" / "val.txt").write_text("".join(f"{f}\n" for f in ids))
     (root / "sequence.json").write_text(json.dumps(meta, indent=2) + "\n")
     return load_sequence(root)
@@ -232,7 +233,6 @@ def _write_frames(root: Path, ids: Sequence[str], actors: list[Actor], static: A
     """Cast and write frame ``i`` of the drive as ``training/{velodyne,label_2,calib}/ids[i]``."""
     for d in ("velodyne", "label_2", "calib"):
         (root / "training" / d).mkdir(parents=True, exist_ok=True)
-    (root / "ImageSets").mkdir(parents=True, exist_ok=True)
     calib = kitti_calib()
     calib_text = calib.to_text()
     T = len(ids)
