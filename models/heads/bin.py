@@ -188,61 +188,43 @@ class BinHead(DenseHead):
             gt_boxes: per frame (M_b, 7) LiDAR boxes.
             gt_labels: per frame (M_b,) int64 class index; labels outside ``[0, C)`` are dropped.
         """
-        g, c = self.grid, len(self.class_names)
-        bsz, hw = len(gt_boxes), g.height * g.width
-        boxes = torch.cat([bx.to(device, torch.float32).reshape(-1, 7) for bx in gt_boxes])
-        labels = torch.cat([lb.to(device, torch.long).reshape(-1) for lb in gt_labels])
-        batch = torch.cat([torch.full((len(bx),), i, device=device, dtype=torch.long) for i, bx in enumerate(gt_boxes)])
-        keep = (labels >= 0) & (labels < c)
-        boxes, labels, batch = boxes[keep], labels[keep], batch[keep]
+        g, hw = self.grid, self.grid.height * self.grid.width
+        bsz = len(gt_boxes)
+        boxes, labels, batch = _flatten_gt(gt_boxes, gt_labels, len(self.class_names), device)
+        cells = self._candidate_cells(boxes, batch)
+        win = _nearest_claim(cells, bsz * hw)
+        heatmap, weight = _score_maps(labels, cells, win, (bsz, len(self.class_names), g.height, g.width))
 
-        # Candidate cells: a (2k+1)^2 window around each centre's cell, k covering the search
-        # range plus the one-cell ignore band.
-        r = self.coder.search_range
+        gi, _ = torch.nonzero(win, as_tuple=True)                       # object of each positive
+        pos_flat = cells.flat[win]
+        x_bin, x_res = self.coder.encode_offset(cells.dx[win])
+        y_bin, y_res = self.coder.encode_offset(cells.dy[win])
+        yaw_bin, yaw_res = self.coder.encode_yaw(boxes[gi, 6])
+        size_t = self.size_templates[labels[gi]] if self.use_templates else None
+        size_bin, size_res = encode_size(boxes[gi, 3:6], size_t)
+        if size_bin is None:
+            size_bin = torch.zeros_like(x_bin)
+        return BinTargets(heatmap, weight, pos_flat // hw, (pos_flat % hw) // g.width,
+                          pos_flat % g.width, labels[gi], x_bin, x_res, y_bin, y_res, yaw_bin, yaw_res,
+                          size_bin, size_res, boxes[gi, 2])
+
+    def _candidate_cells(self, boxes: Tensor, batch: Tensor) -> _CandidateCells:
+        """The (2k+1)^2 window of cells around each of the G centres' cells, k covering the
+        search range plus the one-cell ignore band; every field is (G, Wn)."""
+        g, r = self.grid, self.coder.search_range
+        device = boxes.device
         kx, ky = math.ceil(r / g.cell_x) + 1, math.ceil(r / g.cell_y) + 1
         wy, wx = torch.meshgrid(torch.arange(-ky, ky + 1, device=device), torch.arange(-kx, kx + 1, device=device),
                                 indexing="ij")
-        cx = torch.floor((boxes[:, 0] - g.x_min) / g.cell_x).long()[:, None] + wx.reshape(1, -1)   # (G, Wn)
+        cx = torch.floor((boxes[:, 0] - g.x_min) / g.cell_x).long()[:, None] + wx.reshape(1, -1)
         cy = torch.floor((boxes[:, 1] - g.y_min) / g.cell_y).long()[:, None] + wy.reshape(1, -1)
         dx = boxes[:, 0:1] - (g.x_min + (cx.float() + 0.5) * g.cell_x)
         dy = boxes[:, 1:2] - (g.y_min + (cy.float() + 0.5) * g.cell_y)
         inside = (cx >= 0) & (cx < g.width) & (cy >= 0) & (cy < g.height)
         fg = inside & (dx.abs() <= r) & (dy.abs() <= r)
         band = inside & (dx.abs() <= r + g.cell_x) & (dy.abs() <= r + g.cell_y)   # fg or ambiguous
-        flat = batch[:, None] * hw + cy.clamp(0, g.height - 1) * g.width + cx.clamp(0, g.width - 1)
-
-        # Nearest centre wins a contested cell; ties go to the lower candidate id.
-        dist = torch.where(fg, dx * dx + dy * dy, torch.full_like(dx, float("inf")))
-        best = torch.full((bsz * hw,), float("inf"), device=device).scatter_reduce(
-            0, flat.reshape(-1), dist.reshape(-1), "amin")
-        win = fg & (dist == best[flat])
-        cand = torch.arange(flat.numel(), device=device).reshape(flat.shape)
-        big = torch.iinfo(torch.long).max
-        first = torch.full((bsz * hw,), big, device=device, dtype=torch.long).scatter_reduce(
-            0, flat.reshape(-1), torch.where(win, cand, big).reshape(-1), "amin")
-        win &= cand == first[flat]
-
-        lab = labels[:, None].expand_as(flat)
-        heat_idx = lab * hw + (flat % hw) + (flat // hw) * (c * hw)   # index into (B, C, H, W)
-        heatmap = torch.zeros(bsz * c * hw, device=device)
-        weight = torch.ones(bsz * c * hw, device=device)
-        weight[heat_idx[band]] = 0.0
-        weight[heat_idx[win]] = 1.0
-        heatmap[heat_idx[win]] = 1.0
-
-        gi, _ = torch.nonzero(win, as_tuple=True)                       # object of each positive
-        pos_flat = flat[win]
-        x_bin, x_res = self.coder.encode_offset(dx[win])
-        y_bin, y_res = self.coder.encode_offset(dy[win])
-        yaw_bin, yaw_res = self.coder.encode_yaw(boxes[gi, 6])
-        size_t = self.size_templates[labels[gi]] if self.use_templates else None
-        size_bin, size_res = encode_size(boxes[gi, 3:6], size_t)
-        if size_bin is None:
-            size_bin = torch.zeros_like(x_bin)
-        shape = (bsz, c, g.height, g.width)
-        return BinTargets(heatmap.view(shape), weight.view(shape), pos_flat // hw, (pos_flat % hw) // g.width,
-                          pos_flat % g.width, labels[gi], x_bin, x_res, y_bin, y_res, yaw_bin, yaw_res,
-                          size_bin, size_res, boxes[gi, 2])
+        flat = batch[:, None] * (g.height * g.width) + cy.clamp(0, g.height - 1) * g.width + cx.clamp(0, g.width - 1)
+        return _CandidateCells(flat, dx, dy, fg, band)
 
     # --- loss ----------------------------------------------------------------------------
     def loss(self, output: BinHeadOutput, gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
@@ -344,3 +326,58 @@ class BinHead(DenseHead):
         res = res.view(*label.shape, c * k, 3)
         res = res.gather(2, (label * k + tmpl_idx)[..., None, None].expand(*label.shape, 1, 3)).squeeze(2)
         return decode_size(tmpl_idx, res, self.size_templates[label])
+
+
+class _CandidateCells(NamedTuple):
+    """The cells near each ground-truth centre, all (G, Wn): G objects x Wn window cells.
+
+    flat: cell index into (B * H * W);  dx, dy: centre minus cell centre (metres);
+    fg: inside the grid and within the search range;  band: fg or in the one-cell ignore band.
+    """
+
+    flat: Tensor
+    dx: Tensor
+    dy: Tensor
+    fg: Tensor
+    band: Tensor
+
+
+def _flatten_gt(gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor], n_classes: int,
+                device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """A batch's boxes (G, 7), labels (G,) and frame index (G,), labels outside [0, C) dropped."""
+    boxes = torch.cat([bx.to(device, torch.float32).reshape(-1, 7) for bx in gt_boxes])
+    labels = torch.cat([lb.to(device, torch.long).reshape(-1) for lb in gt_labels])
+    batch = torch.cat([torch.full((len(bx),), i, device=device, dtype=torch.long) for i, bx in enumerate(gt_boxes)])
+    keep = (labels >= 0) & (labels < n_classes)
+    return boxes[keep], labels[keep], batch[keep]
+
+
+def _nearest_claim(cells: _CandidateCells, n_cells: int) -> Tensor:
+    """(G, Wn) bool: the foreground claims that win their cell -- the nearest centre, ties to the
+    lower candidate id -- so that each cell is a positive of at most one object."""
+    flat = cells.flat.reshape(-1)
+    dist = torch.where(cells.fg, cells.dx * cells.dx + cells.dy * cells.dy, torch.full_like(cells.dx, float("inf")))
+    best = torch.full((n_cells,), float("inf"), device=flat.device).scatter_reduce(0, flat, dist.reshape(-1), "amin")
+    win = cells.fg & (dist == best[cells.flat])
+    cand = torch.arange(flat.numel(), device=flat.device).reshape(cells.flat.shape)
+    big = torch.iinfo(torch.long).max
+    first = torch.full((n_cells,), big, device=flat.device, dtype=torch.long).scatter_reduce(
+        0, flat, torch.where(win, cand, big).reshape(-1), "amin")
+    return win & (cand == first[cells.flat])
+
+
+def _score_maps(labels: Tensor, cells: _CandidateCells, win: Tensor,
+                shape: tuple[int, int, int, int]) -> tuple[Tensor, Tensor]:
+    """Focal-loss target and weight, both ``shape`` (B, C, H, W): 1 at the winning cells, weight
+    0 in each claimant's class channel over its ignore band unless the cell is its positive."""
+    _, c, h, w = shape
+    hw = h * w
+    lab = labels[:, None].expand_as(cells.flat)
+    heat_idx = lab * hw + (cells.flat % hw) + (cells.flat // hw) * (c * hw)   # index into (B, C, H, W)
+    n = shape[0] * c * hw
+    heatmap = torch.zeros(n, device=labels.device)
+    weight = torch.ones(n, device=labels.device)
+    weight[heat_idx[cells.band]] = 0.0
+    weight[heat_idx[win]] = 1.0
+    heatmap[heat_idx[win]] = 1.0
+    return heatmap.view(shape), weight.view(shape)
