@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bench.synth.scene import GROUND, Scene
+from bench.synth.scene import GROUND, GroundPlane, Scene
 from bench.synth.sensors import SensorPreset, ray_grid
 
 
@@ -168,12 +168,7 @@ def cast(scene: Scene, sensor: SensorPreset, rng: np.random.Generator, beam_orde
     grid = ray_grid(sensor)
     dirs = grid.directions_t                                         # (3, R) rows x, y, z
     n_rays, n_cols = dirs.shape[1], len(grid.azimuths)
-    g = scene.ground
-    # ground plane z = -H + a x + b y  ->  t = -H / (dz - a dx - b dy) for a downward-facing denominator
-    denom = dirs[2] - np.float32(g.slope_x) * dirs[0] - np.float32(g.slope_y) * dirs[1]
-    with np.errstate(divide="ignore"):
-        t_ground = np.where(denom < -1e-6, np.float32(-g.height) / denom, np.float32(np.inf)).astype(np.float32)
-    cos_ground = np.abs(denom) / np.float32(np.sqrt(1.0 + g.slope_x ** 2 + g.slope_y ** 2))
+    t_ground, cos_ground = _ground_hits(dirs, scene.ground)
 
     boxes, owner, refl, por = scene.primitives()
     r0, r1, c0, c1 = _footprints(boxes, sensor, grid.elevations, grid.azimuths)
@@ -184,45 +179,60 @@ def cast(scene: Scene, sensor: SensorPreset, rng: np.random.Generator, beam_orde
     # porous parts let a ray through; the next surface along it then wins
     passes = rng.random(len(ray)) < por[prim]
     t_eff = np.where(passes, np.float32(np.inf), t_geo)
-
     best = t_ground.copy()
     np.minimum.at(best, ray, t_eff)
     winner = np.full(n_rays, -1, dtype=np.int64)                     # pair index, -1 = ground/none
     won = np.flatnonzero(t_eff == best[ray])
     winner[ray[won]] = won
-
     occ_toward, occ_blocked = _occlusion(ray, owner[prim], t_geo, best, len(scene.objects))
 
     ids = np.flatnonzero((best <= sensor.max_range) & (best >= sensor.min_range))
     w = winner[ids]
     on_obj = w >= 0
     wo = w[on_obj]
-    albedo = np.full(len(ids), g.reflectivity, dtype=np.float32)
+    albedo = np.full(len(ids), scene.ground.reflectivity, dtype=np.float32)
     albedo[on_obj] = refl[prim[wo]]
     cos_inc = cos_ground[ids]
     cos_inc[on_obj] = cos[wo]
     hit_idx = np.full(len(ids), GROUND, dtype=np.int64)
     hit_idx[on_obj] = owner[prim[wo]]
 
-    t = best[ids]
-    drop_p = sensor.dropout + sensor.far_dropout * (t / np.float32(sensor.max_range)) ** 2 * (1.0 - albedo)
-    u_drop = rng.random(len(ids), dtype=np.float32)
-    noise_r = rng.standard_normal(len(ids), dtype=np.float32)
-    noise_i = rng.standard_normal(len(ids), dtype=np.float32)
-    keep = np.flatnonzero(u_drop >= drop_p)
-    ids, t, albedo, cos_inc = ids[keep], t[keep], albedo[keep], cos_inc[keep]
-    t_noisy = np.maximum(t + noise_r[keep] * np.float32(sensor.range_noise_std), np.float32(sensor.min_range))
-    pts = np.empty((len(ids), 4), dtype=np.float32)
-    for k in range(3):
-        pts[:, k] = dirs[k, ids] * t_noisy
-    pts[:, 3] = np.clip(albedo * (0.3 + 0.7 * cos_inc) + noise_i[keep] * np.float32(sensor.intensity_noise_std),
-                        0.0, 1.0)
-    hit_kept = hit_idx[keep]
+    keep, pts = _returns(dirs, ids, best[ids], albedo, cos_inc, sensor, rng)
+    ids, hit_kept = ids[keep], hit_idx[keep]
     if beam_order == "top_first":               # ray ids are row-major with rows ascending in elevation
         n_rows = n_rays // n_cols
         order = np.argsort((n_rows - 1 - ids // n_cols) * n_cols + ids % n_cols, kind="stable")
         pts, hit_kept, ids = pts[order], hit_kept[order], ids[order]
     return Scan(pts, hit_kept, ids, occ_toward, occ_blocked)
+
+
+def _ground_hits(dirs: np.ndarray, g: GroundPlane) -> tuple[np.ndarray, np.ndarray]:
+    """(R,) range to the ground plane along each ray (inf where it never meets it) and the
+    |cosine| of the incidence angle there."""
+    # ground plane z = -H + a x + b y  ->  t = -H / (dz - a dx - b dy) for a downward-facing denominator
+    denom = dirs[2] - np.float32(g.slope_x) * dirs[0] - np.float32(g.slope_y) * dirs[1]
+    with np.errstate(divide="ignore"):
+        t_ground = np.where(denom < -1e-6, np.float32(-g.height) / denom, np.float32(np.inf)).astype(np.float32)
+    cos_ground = np.abs(denom) / np.float32(np.sqrt(1.0 + g.slope_x ** 2 + g.slope_y ** 2))
+    return t_ground, cos_ground
+
+
+def _returns(dirs: np.ndarray, ids: np.ndarray, t: np.ndarray, albedo: np.ndarray, cos_inc: np.ndarray,
+             sensor: SensorPreset, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Dropout, range noise and intensity for the N rays ``ids`` that hit something at range ``t``:
+    the indices (into the N) of the returns kept and their (K, 4) points x, y, z, intensity."""
+    drop_p = sensor.dropout + sensor.far_dropout * (t / np.float32(sensor.max_range)) ** 2 * (1.0 - albedo)
+    u_drop = rng.random(len(ids), dtype=np.float32)
+    noise_r = rng.standard_normal(len(ids), dtype=np.float32)
+    noise_i = rng.standard_normal(len(ids), dtype=np.float32)
+    keep = np.flatnonzero(u_drop >= drop_p)
+    t_noisy = np.maximum(t[keep] + noise_r[keep] * np.float32(sensor.range_noise_std), np.float32(sensor.min_range))
+    pts = np.empty((len(keep), 4), dtype=np.float32)
+    for k in range(3):
+        pts[:, k] = dirs[k, ids[keep]] * t_noisy
+    pts[:, 3] = np.clip(albedo[keep] * (0.3 + 0.7 * cos_inc[keep]) + noise_i[keep] * np.float32(sensor.intensity_noise_std),
+                        0.0, 1.0)
+    return keep, pts
 
 
 def _occlusion(ray: np.ndarray, obj: np.ndarray, t_geo: np.ndarray, best: np.ndarray, n_obj: int
