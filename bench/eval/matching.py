@@ -171,15 +171,21 @@ def _simulate(bk: _Bucket, gt: FlatObjects, det: FlatObjects, ig_gt, ig_det, dc_
         (tp_score, tp_frame) of the threshold pass, and the breaks
         (score, frame, d_tp, d_fp, d_sim) of the precision pass.
     """
-    C, G, D = bk.overlap.shape
     gpad, dpad = bk.gt < 0, bk.det < 0
     g_ig = np.where(gpad, -1, ig_gt[np.maximum(bk.gt, 0)])        # (C, G)
     d_ig = np.where(dpad, -1, ig_det[np.maximum(bk.det, 0)])      # (C, D)
     score = np.where(dpad, -np.inf, det.score[np.maximum(bk.det, 0)])
     frame = det.frame[bk.det[:, 0]]
     edge = bk.overlap > 0  # candidate edges were filtered by min_overlap > 0 already
+    tp_s, tp_f = _threshold_pass(edge, score, g_ig, d_ig, frame)
+    breaks = _precision_pass(bk, edge, score, g_ig, d_ig, frame, gt, det, dc_hit)
+    return (tp_s, tp_f), breaks
 
-    # -- pass 1 (compute_fp = false): highest-score unassigned candidate, ignored ones included
+
+def _threshold_pass(edge, score, g_ig, d_ig, frame):
+    """The devkit's ``compute_fp = false`` pass: each ground truth in file order takes the
+    highest-score unassigned candidate, ignored ones included; the (score, frame) of its TPs."""
+    C, G, D = edge.shape
     assigned = np.zeros((C, D), bool)
     rows = np.arange(C)
     tp_s, tp_f = [], []
@@ -191,8 +197,14 @@ def _simulate(bk: _Bucket, gt: FlatObjects, det: FlatObjects, ig_gt, ig_det, dc_
         tp = found & (g_ig[:, g] == 0) & (d_ig[rows, j] == 0)
         tp_s.append(score[rows[tp], j[tp]])
         tp_f.append(frame[tp])
+    return np.concatenate(tp_s), np.concatenate(tp_f)
 
-    # -- pass 2 (compute_fp = true) at every level k = 1..n_det (the k best-scored detections present)
+
+def _precision_pass(bk: _Bucket, edge, score, g_ig, d_ig, frame, gt: FlatObjects, det: FlatObjects, dc_hit):
+    """The devkit's ``compute_fp = true`` pass at every level k = 1..n_det of each component (its
+    k best-scored detections present), as breaks (score, frame, d_tp, d_fp, d_sim)."""
+    G, D = edge.shape[1:]
+    rows = np.arange(edge.shape[0])
     rank = np.argsort(np.argsort(-score, axis=1, kind="stable"), axis=1)  # 0 = best score
     inst = np.repeat(rows, bk.n_det)                                   # instance -> component
     level = np.arange(len(inst)) - np.repeat(np.cumsum(bk.n_det) - bk.n_det, bk.n_det) + 1
@@ -201,11 +213,10 @@ def _simulate(bk: _Bucket, gt: FlatObjects, det: FlatObjects, ig_gt, ig_det, dc_
     i_gig = g_ig[inst]
     alpha_d = det.alpha[np.maximum(bk.det, 0)][inst]
     alpha_g = gt.alpha[np.maximum(bk.gt, 0)][inst]
-    n_inst = len(inst)
-    irows = np.arange(n_inst)
-    assigned = np.zeros((n_inst, D), bool)
-    tp = np.zeros(n_inst)
-    sim = np.zeros(n_inst)
+    irows = np.arange(len(inst))
+    assigned = np.zeros((len(inst), D), bool)
+    tp = np.zeros(len(inst))
+    sim = np.zeros(len(inst))
     for g in range(G):
         cand = i_edge[:, g, :] & present & ~assigned
         valid = cand & (i_dig == 0)
@@ -216,13 +227,10 @@ def _simulate(bk: _Bucket, gt: FlatObjects, det: FlatObjects, ig_gt, ig_det, dc_
         assigned[irows[found], j[found]] = True
         hit = has_v & (i_gig[:, g] == 0)
         tp += hit
-        delta = alpha_g[:, g] - alpha_d[irows, j]
-        sim += np.where(hit, (1.0 + np.cos(delta)) / 2.0, 0.0)
+        sim += np.where(hit, (1.0 + np.cos(alpha_g[:, g] - alpha_d[irows, j])) / 2.0, 0.0)
     fp = (present & (i_dig == 0) & ~assigned & ~dc_hit[np.maximum(bk.det, 0)][inst]).sum(1).astype(np.float64)
     # per-level counts -> steps relative to the previous level (level 0 counts nothing)
     first = level == 1
     d_tp, d_fp, d_sim = (np.where(first, x, x - np.roll(x, 1)) for x in (tp, fp, sim))
     kth = np.argmax(rank[inst] == (level - 1)[:, None], axis=1)         # the detection entering at this level
-    br_score = score[inst, kth]
-    return ((np.concatenate(tp_s), np.concatenate(tp_f)),
-            (br_score, frame[inst], d_tp, d_fp, d_sim))
+    return score[inst, kth], frame[inst], d_tp, d_fp, d_sim
