@@ -211,8 +211,7 @@ def assign_targets_local(anchors: Tensor, anchor_class: Tensor, matched: Tensor,
         anchor_footprints: (N, 4) :func:`aligned_footprints` of ``anchors`` (a cache), or None.
     """
     n, dev = anchors.shape[0], anchors.device
-    H, W = grid_hw
-    A = n // (H * W)
+    A = n // (grid_hw[0] * grid_hw[1])
     labels = torch.zeros((n,), dtype=torch.long, device=dev)
     gt_index = torch.full((n,), -1, dtype=torch.long, device=dev)
     reg = anchors.new_zeros((n, coder.code_size))
@@ -221,15 +220,7 @@ def assign_targets_local(anchors: Tensor, anchor_class: Tensor, matched: Tensor,
         return AnchorTargets(labels, gt_index, reg)
     fa = anchor_footprints if anchor_footprints is not None else aligned_footprints(anchors)
     fg = aligned_footprints(gt_boxes)                                                    # (M, 4)
-    c_lo, c_hi, r_lo, r_hi = box_windows(fa, fg, grid_hw)
-    kx = max(int((c_hi - c_lo).max()), 1)
-    ky = max(int((r_hi - r_lo).max()), 1)
-    cols = c_lo[:, None] + torch.arange(kx, device=dev)                                  # (M, kx)
-    rows = r_lo[:, None] + torch.arange(ky, device=dev)                                  # (M, ky)
-    inside = (rows < r_hi[:, None])[:, :, None, None] & (cols < c_hi[:, None])[:, None, :, None]
-    idx = (rows.clamp(max=H - 1)[:, :, None, None] * W + cols.clamp(max=W - 1)[:, None, :, None]) * A \
-        + torch.arange(A, device=dev)                                                   # (M, ky, kx, A)
-    idx, inside = idx.reshape(m, -1), inside.expand(-1, -1, -1, A).reshape(m, -1)
+    idx, inside = _window_anchors(fa, fg, grid_hw, A)                                    # (M, K)
     iou = aligned_iou(fa[idx], fg[:, None])                                              # (M, K)
     valid = inside & (anchor_class[idx] == gt_labels[:, None])
     iou = torch.where(valid, iou, iou.new_tensor(-1.0))                                 # (M, K)
@@ -250,6 +241,22 @@ def assign_targets_local(anchors: Tensor, anchor_class: Tensor, matched: Tensor,
     fg_idx = torch.nonzero(fg_mask, as_tuple=True)[0]
     reg[fg_idx] = coder.encode(gt_boxes[best_gt[fg_idx]], anchors[fg_idx])
     return AnchorTargets(labels, gt_index, reg)
+
+
+def _window_anchors(fa: Tensor, fg: Tensor, grid_hw: tuple[int, int], n_rot: int) -> tuple[Tensor, Tensor]:
+    """The anchors of each box's grid window: (M, K) anchor index and whether it lies inside the
+    box's own window (K = ky * kx * n_rot, the largest window; smaller ones padded, clamped)."""
+    H, W = grid_hw
+    dev, m = fg.device, fg.shape[0]
+    c_lo, c_hi, r_lo, r_hi = box_windows(fa, fg, grid_hw)
+    kx = max(int((c_hi - c_lo).max()), 1)
+    ky = max(int((r_hi - r_lo).max()), 1)
+    cols = c_lo[:, None] + torch.arange(kx, device=dev)                                  # (M, kx)
+    rows = r_lo[:, None] + torch.arange(ky, device=dev)                                  # (M, ky)
+    inside = (rows < r_hi[:, None])[:, :, None, None] & (cols < c_hi[:, None])[:, None, :, None]
+    idx = (rows.clamp(max=H - 1)[:, :, None, None] * W + cols.clamp(max=W - 1)[:, None, :, None]) * n_rot \
+        + torch.arange(n_rot, device=dev)                                               # (M, ky, kx, A)
+    return idx.reshape(m, -1), inside.expand(-1, -1, -1, n_rot).reshape(m, -1)
 
 
 def aligned_footprints(boxes: Tensor) -> Tensor:
