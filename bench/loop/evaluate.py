@@ -250,30 +250,45 @@ def evaluate_detector(cfg: DictConfig, model: torch.nn.Module, val_ds: Any, devi
     result = evaluate_frames(frames, val_ds, list(cfg.dataset.class_names), run_dir, image_size=e.image_size,
                              fov_only=e.fov_only, bootstrap=e.bootstrap, seed=cfg.seed, relaxed=e.relaxed,
                              recall_ks=e.recall_ks, recall_ious=e.recall_ious)
-    clouds = [val_ds[i].points.to(device) for i in range(min(e.speed.frames, len(val_ds)))]
-    runtime = isinstance(predictor, RuntimeDetector)
-    speed = measure_speed(predictor if given else _speed_runner(model, predictor, e.speed.fast_path), clouds, device,
-                          warmup=e.speed.warmup, iterations=e.speed.iterations, precision=precision,
-                          params=sum(p.numel() for p in model.parameters()), flops_model=model if runtime else None)
-    if runtime:
-        speed.update(runtime_block(predictor.runtime, predictor))
-    artifacts = {"predictions": "predictions/", "recall_csv": "recall.csv", "recall_png": "recall.png", "bev": []}
-    index = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
-    for fid, pred, gt in frames[: e.bev_frames]:
-        png = plots.bev_picture(run_dir / "bev" / f"{fid}.png", val_ds[index[fid]].points, gt, pred.detections.boxes,
-                                pred.detections.scores, list(cfg.model.point_cloud_range),
-                                title=f"{cfg.model.name} - val frame {fid} (green: ground truth, red: detections)")
-        artifacts["bev"].append(str(png.relative_to(run_dir)))
-    for metric in ("3d", "bev"):
-        title = f"{cfg.model.name}: {metric.upper()} precision-recall (devkit's interpolated curve, val split)"
-        if plots.pr_curves(run_dir / f"pr_{metric}.png", result["pr_curves"], metric, title=title):
-            artifacts[f"pr_{metric}"] = f"pr_{metric}.png"
+    speed = _speed_block(model, predictor, given, val_ds, device, e.speed, precision)
+    artifacts = {"predictions": "predictions/", "recall_csv": "recall.csv", "recall_png": "recall.png",
+                 **_pictures(frames[: e.bev_frames], val_ds, result["pr_curves"], cfg.model, run_dir)}
     skipped = getattr(val_ds, "skipped", None)
     if skipped and any(skipped.values()):
         log.warning("val split: skipped while reading (counted, see metrics.json skipped_frames.val): %s", skipped)
     return {"ap": result["ap"], "recall": result["recall"], "val_frames": result["val_frames"],
             "fov_dropped_detections": result["fov_dropped_detections"], "inference_memory": mem.as_dict(),
             "speed": speed, "artifacts": artifacts, "val_skipped_frames": skipped}
+
+
+def _speed_block(model: torch.nn.Module, predictor: torch.nn.Module, given: bool, val_ds: Any, device: str,
+                 speed_cfg: DictConfig, precision: str) -> dict[str, Any]:
+    """metrics.json's ``speed``: the predictor timed on the first ``speed.frames`` val clouds (a
+    runtime's block added when it is an ONNX Runtime / OpenVINO one; FLOPs are ``model``'s)."""
+    clouds = [val_ds[i].points.to(device) for i in range(min(speed_cfg.frames, len(val_ds)))]
+    runtime = isinstance(predictor, RuntimeDetector)
+    speed = measure_speed(predictor if given else _speed_runner(model, predictor, speed_cfg.fast_path), clouds, device,
+                          warmup=speed_cfg.warmup, iterations=speed_cfg.iterations, precision=precision,
+                          params=sum(p.numel() for p in model.parameters()), flops_model=model if runtime else None)
+    if runtime:
+        speed.update(runtime_block(predictor.runtime, predictor))
+    return speed
+
+
+def _pictures(frames: list, val_ds: Any, pr: dict, model_cfg: DictConfig, run_dir: Path) -> dict[str, Any]:
+    """BEV pictures of ``frames`` and the 3D / BEV precision-recall plots; their artifact paths."""
+    artifacts: dict[str, Any] = {"bev": []}
+    index = {fid: i for i, fid in enumerate(val_ds.frame_ids)}
+    for fid, pred, gt in frames:
+        png = plots.bev_picture(run_dir / "bev" / f"{fid}.png", val_ds[index[fid]].points, gt, pred.detections.boxes,
+                                pred.detections.scores, list(model_cfg.point_cloud_range),
+                                title=f"{model_cfg.name} - val frame {fid} (green: ground truth, red: detections)")
+        artifacts["bev"].append(str(png.relative_to(run_dir)))
+    for metric in ("3d", "bev"):
+        title = f"{model_cfg.name}: {metric.upper()} precision-recall (devkit's interpolated curve, val split)"
+        if plots.pr_curves(run_dir / f"pr_{metric}.png", pr, metric, title=title):
+            artifacts[f"pr_{metric}"] = f"pr_{metric}.png"
+    return artifacts
 
 
 @torch.no_grad()
