@@ -173,3 +173,8 @@ python -m bench.train model=pv_rcnn_pp_cpu seed=0 train=cpu $LONG resume=true &&
 python -m bench.train model=pv_rcnn_pp_cpu seed=1 train=cpu $LONG resume=true
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-24 15:56 UTC (at 615c1cb): seed 2 continued from its interrupt checkpoint (epoch 12 and
+# 58 batches) on one core, beside the ablation's runs on the other; the machine was shut down in
+# epoch 17 (after 16:30:59) and the checkpoints with it, so what it wrote to epoch 16 is committed
+# as it stood (status "running"). Finishing seed 2 means the same command on a clean folder:
+python -m bench.train model=pv_rcnn_pp_cpu seed=2 train=cpu $LONG resume=true
