@@ -34,7 +34,8 @@ def test_groups_average_over_seeds_and_keep_incomplete_runs_apart(results: Path)
     assert m.mean == pytest.approx(66.0)
     others = {r["run_name"]: r["status"] for r in board.others}
     assert others == {"broken_channels_synth_hdl64_s0": "failed", "pointpillars_cpu_synth_hdl64_s7": "interrupted",
-                      "pillarbin_cpu_synth_hdl64_s9": "running", "half_written": "unreadable"}
+                      "pillarbin_cpu_synth_hdl64_s9": "abandoned",  # "running", and no process holds it
+                      "half_written": "unreadable"}
     ap3d = board.tables["ap_3d"][1]
     assert "99.00" not in ap3d.to_string()  # the interrupted run's numbers never reach the rows
     assert set(ap3d["configuration"]) == set(labels)
@@ -134,3 +135,22 @@ def test_commands_name_the_commits_their_runs_recorded():
         r["git"] = {"commit": commit, "dirty": dirty}
     (line,) = commands_of(lb.Leaderboard(groups=group_runs(runs), others=[], tables={}, long=pd.DataFrame()))
     assert line == "python -m bench.train model=pointpillars_cpu   # at aaaaaaa, bbbbbbb (dirty)"
+
+
+def test_a_running_record_no_process_holds_is_listed_as_abandoned(tmp_path: Path) -> None:
+    """A metrics.json left at ``running`` by a killed run (no live lock holder) is reported as
+    ``abandoned``; one whose folder a live process holds stays ``running``; the files are untouched."""
+    import json
+
+    from bench.loop.run_lock import hold
+
+    runs = tmp_path / "runs"
+    for name in ("dead", "live"):
+        (runs / name).mkdir(parents=True)
+        (runs / name / "metrics.json").write_text(json.dumps({"status": "running", "run_name": name}))
+    with hold(runs / "live"):
+        _, others = lb.load_runs(tmp_path)
+    status = {r["run_name"]: r["status"] for r in others}
+    assert status == {"dead": "abandoned", "live": "running"}
+    assert "no process holds" in lb.not_completed_table(others).set_index("run").loc["dead", "error"]
+    assert json.loads((runs / "dead" / "metrics.json").read_text())["status"] == "running"

@@ -31,7 +31,9 @@ Tables (Markdown ``leaderboard.md``, LaTeX ``leaderboard.tex``, one CSV per tabl
   rows that had not (``no``) or never measured one (``no curve``);
 * ``profiles``: every ``<results_dir>/profile/*/profile.json`` (``python -m bench.profile``), e.g.
   GPU timings of models trained elsewhere;
-* ``not_completed``: the runs left out, with status and error.
+* ``not_completed``: the runs left out, with status and error; a record still saying ``running``
+  when no process holds its folder's lock (:mod:`bench.loop.run_lock`) is listed as
+  ``abandoned``.
 
 Plots: ``recall_vs_k.png`` (recall against K per row), ``ap_vs_fps.png`` (main figure
 against FPS, with interval bars; the device is in the axis label) and ``curves.png`` (main
@@ -54,6 +56,7 @@ import pandas as pd
 from bench.deploy.leaderboard import add_runtime_columns, row_key
 from bench.io_atomic import atomic_path, atomic_write_text
 from bench.loop.config import IDENTITY_KEYS, config_group_key
+from bench.loop.run_lock import is_held
 
 log = logging.getLogger("bench.leaderboard")
 
@@ -77,8 +80,19 @@ def load_runs(results_dir: Path) -> tuple[list[dict[str, Any]], list[dict[str, A
         if rec.get("status") == "completed" and rec.get("ap"):
             done.append(rec)
         else:
-            others.append(rec)
+            others.append(_mark_abandoned(rec, path.parent))
     return done, others
+
+
+def _mark_abandoned(rec: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """A record that says ``running`` while no process holds its folder is reported as
+    ``abandoned``: the run ended without recording why (killed, or its machine went down).
+    The file itself is left as it is."""
+    if rec.get("status") != "running" or is_held(run_dir):
+        return rec
+    return {**rec, "status": "abandoned", "error": {
+        "message": "metrics.json says running, but no process holds the run folder: it ended unrecorded "
+                   "(killed, or its machine went down); resume=true continues from its last checkpoint, if any"}}
 
 
 @dataclass

@@ -60,3 +60,24 @@ def hold(run_dir: str | os.PathLike) -> Iterator[Path]:
             fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+def is_held(run_dir: str | os.PathLike) -> bool:
+    """Whether a live process on this host holds ``run_dir``'s lock (False with no lock file).
+
+    A metrics.json that still says ``running`` when no process holds its folder belongs to a run
+    that ended without recording why (SIGKILL, or its machine went down). The probe takes a
+    shared lock for an instant, so a run starting in that instant would refuse as if in use."""
+    try:
+        fd = os.open(Path(run_dir) / LOCK_NAME, os.O_RDONLY)
+    except FileNotFoundError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
