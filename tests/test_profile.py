@@ -12,7 +12,7 @@ import torch
 
 from bench.loop import checkpoint as ckpt
 from bench.loop.checkpoint import load_weights
-from bench.loop.timing import measure_speed
+from bench.loop.timing import cpu_isa, device_name, measure_speed
 from models.build import build_detector, compose_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -44,6 +44,23 @@ def test_speed_block_stages_and_flops() -> None:
     assert s["latency_ms"]["p90"] >= s["latency_ms"]["median"] > 0 and s["fps"] == pytest.approx(1000 / s["latency_ms"]["median"])
     assert s["flops_per_frame"] > 1e8 and s["params"] == sum(p.numel() for p in model.parameters())
     assert model.training is False
+
+
+def test_device_name_says_the_cpu_vector_isa() -> None:
+    """Two CPUs with one model name ("AMD EPYC") but AVX2 against AVX-512 step at different
+    speeds: the name a timing carries says which; the bf16 units are named from the flags."""
+    isa = torch.backends.cpu.get_cpu_capability()
+    assert device_name("cpu").endswith(f"torch threads, {cpu_isa(_cpu_flags())})")
+    assert cpu_isa(set()) == isa
+    assert cpu_isa({"avx512_bf16", "amx_tile", "sse2"}) == f"{isa} + AVX512-BF16 + AMX"
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return set()
+    return next((set(line.split(":", 1)[1].split()) for line in lines if line.startswith("flags")), set())
 
 
 def test_cli_profiles_a_real_frame_into_its_run_folder(tmp_path: Path, kitti_frame_file: Path) -> None:

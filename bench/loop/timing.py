@@ -188,13 +188,24 @@ def device_name(device: str) -> str:
     if device.startswith("cuda") and torch.cuda.is_available():
         return torch.cuda.get_device_name(torch.device(device))
 
-    cpu = platform.processor() or platform.machine()
+    cpu, flags = platform.processor() or platform.machine(), set()
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith("model name"):
                     cpu = line.split(":", 1)[1].strip()
+                elif line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
                     break
     except OSError:
         pass
-    return f"{cpu} ({psutil.cpu_count(logical=True)} logical cores, {torch.get_num_threads()} torch threads)"
+    return (f"{cpu} ({psutil.cpu_count(logical=True)} logical cores, {torch.get_num_threads()} torch threads, "
+            f"{cpu_isa(flags)})")
+
+
+def cpu_isa(flags: set[str]) -> str:
+    """The CPU's vector instruction set as torch uses it (``AVX2``, ``AVX512``), with the bf16
+    units named (``AVX512-BF16``, ``AMX``): CPUs that share a model name ("AMD EPYC") step at
+    very different speeds on the same code when these differ, and bf16 pays only with them."""
+    extra = [name for flag, name in (("avx512_bf16", "AVX512-BF16"), ("amx_tile", "AMX")) if flag in flags]
+    return " + ".join([torch.backends.cpu.get_cpu_capability(), *extra])
