@@ -243,3 +243,12 @@ def test_resume_refuses_a_checkpoint_of_another_configuration_or_seed(tmp_path: 
     resumed = _restore(state, saved, cfg, "key-a", model, opt, lc, ctx)
     assert (resumed.pos.epoch, resumed.pos.step, resumed.rng) == (1, 2, None)   # an epoch boundary: no RNG
     assert resumed.record == {"epoch": 1, "batch": 0, "step": 2, "file": "epoch_001.pt"}
+
+
+def test_epoch_log_says_how_long_to_the_last_epoch() -> None:
+    """The pace so far times the epochs left, rounded up; nothing after the last epoch."""
+    from bench.loop.run import _to_go
+
+    assert _to_go(120.0, 2, 4, 6) == "; about 4 min to epoch 6"
+    assert _to_go(61.0, 1, 1, 20) == "; about 2 min to epoch 20"
+    assert _to_go(600.0, 6, 0, 6) == ""

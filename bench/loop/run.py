@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import shutil
 import sys
 import time
@@ -386,8 +387,9 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
         epochs_done = epoch + 1
         path = saver.save(ckpt.Position(epoch + 1, 0, step))
         terms = " ".join(f"{k}={v:.3f}" for k, v in res.parts.items() if k != "loss")
-        log.info("epoch %d/%d: loss %.4f (%s) %.1f frames/s; checkpoint %s", epoch + 1, run.cap, res.mean_loss,
-                 terms, res.frames * ctx.world_size / max(res.seconds, 1e-9), path.name)
+        log.info("epoch %d/%d: loss %.4f (%s) %.1f frames/s; checkpoint %s%s", epoch + 1, run.cap, res.mean_loss,
+                 terms, res.frames * ctx.world_size / max(res.seconds, 1e-9), path.name,
+                 _to_go(time.perf_counter() - t_start, epoch + 1 - pos.epoch, run.cap - epoch - 1, run.cap))
         if stop.requested:
             raise Interrupted(stop.signum or 2, str(path))
         if scorer is not None and lc.settings.due(epoch + 1):
@@ -404,6 +406,15 @@ def fit(cfg: DictConfig, model: torch.nn.Module, train_ds: Any, device: str, ckp
             "time_s": time.perf_counter() - t_start, "resumed_from": resumed.record, "skipped_frames": skipped,
             "speed": {**run.speed.as_dict(), **({"bf16_auto": run.bf16_auto} if run.bf16_auto else {})},
             **thru.as_dict()}
+
+
+def _to_go(elapsed_s: float, epochs_done: int, epochs_left: int, cap: int) -> str:
+    """``"; about N min to epoch CAP"`` at this process's pace so far (its evaluations included),
+    so that a user on a slower machine than the README's sees after one epoch what the run will
+    take (an upper bound under ``train.until_plateau``)."""
+    if epochs_left <= 0 or epochs_done <= 0:
+        return ""
+    return f"; about {math.ceil(elapsed_s / epochs_done * epochs_left / 60)} min to epoch {cap}"
 
 
 def train_and_evaluate(cfg: DictConfig, run_dir: Path, overrides: Sequence[str] = (),
