@@ -176,6 +176,7 @@ def test_leaderboard_shows_curves_and_marks_rows_without_a_plateau(tmp_path: Pat
     assert list(budget.loc["pointpillars_cpu@synth_hdl64", ["2 CPU-min", "4 CPU-min", "10 CPU-min"]]) == \
         ["11.00 ± 1.00", "30.00 ± 1.00", "-"]
     assert budget.loc["second_lite_cpu@synth_hdl64", "2 CPU-min"] == "-"
+    assert budget.loc["pointpillars_cpu@synth_hdl64", "device"] == "cpu (Fixture CPU (2 logical cores), fp32)"
     assert "## equal_budget" in paths["md"].read_text()
 
 

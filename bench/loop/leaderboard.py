@@ -235,6 +235,12 @@ def _speed_stat(g: Group, *path: str) -> Stat:
     return stat([_dig(r, *path) for r in g.runs])
 
 
+def _devices(g: Group) -> str:
+    """The distinct machines a row's runs were timed on (``device (name, precision)``, ``; ``-joined)."""
+    return "; ".join(sorted({f"{_dig(r, 'speed', 'device')} ({_dig(r, 'speed', 'device_name')}, "
+                             f"{_dig(r, 'speed', 'precision') or 'fp32'})" for r in g.runs}))
+
+
 def efficiency_table(groups: Sequence[Group]) -> tuple[pd.DataFrame, pd.DataFrame]:
     rows, longs = [], []
     fields = {"params_M": ("speed", "params"), "GFLOPs": ("speed", "flops_per_frame"),
@@ -245,9 +251,7 @@ def efficiency_table(groups: Sequence[Group]) -> tuple[pd.DataFrame, pd.DataFram
               "CUDA_reserved_MB": ("memory", "inference", "cuda_reserved_peak_mb")}
     scale = {"params_M": 1e-6, "GFLOPs": 1e-9}
     for g in groups:
-        devices = sorted({f"{_dig(r, 'speed', 'device')} ({_dig(r, 'speed', 'device_name')}, "
-                          f"{_dig(r, 'speed', 'precision') or 'fp32'})" for r in g.runs})
-        row = {"configuration": g.label, "seeds": len(g.runs), "device": "; ".join(devices)}
+        row = {"configuration": g.label, "seeds": len(g.runs), "device": _devices(g)}
         for name, path in fields.items():
             s = _speed_stat(g, *path)
             if s.mean is not None and name in scale:
@@ -347,6 +351,7 @@ def equal_budget_table(groups: Sequence[Group], main: dict[str, str], ap_set: st
         for b in budgets_cpu_min:
             values = [_ap_within_budget(r, main, ap_set, b) for r in g.runs]
             row[f"{b:g} CPU-min"] = "-" if None in values else stat(values).text()
+        row["device"] = _devices(g)  # CPU-minutes buy more steps on a faster CPU: say whose they are
         rows.append(row)
     return pd.DataFrame(rows)
 
