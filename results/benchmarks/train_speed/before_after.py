@@ -31,7 +31,6 @@ from __future__ import annotations
 import copy
 import functools
 import json
-import platform
 import statistics
 import sys
 import time
@@ -45,6 +44,7 @@ from bench.io_atomic import atomic_write_json
 from bench.loop import engine, metrics, seeding
 from bench.loop.engine import build_optimizer
 from bench.loop.memory import PeakMemory
+from bench.loop.timing import device_name
 from bench.loop.train_speed import SpeedOptions, VariantTimes, _timed_step, apply, time_data
 from models.build import build_detector
 from models.heads.anchor_targets import nearest_bev_iou
@@ -124,10 +124,8 @@ def main(out_path: str, rounds: int = 6, steps: int = 3, models: str = ",".join(
     torch.set_num_threads(2)
     t0 = time.time()
     res = {m: bench_model(m, rounds, steps) for m in models.split(",")}
-    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                if ln.startswith("model name")), platform.processor())
     record = {"command": "python results/benchmarks/train_speed/before_after.py " + " ".join(sys.argv[1:]),
-              "cpu": cpu, "threads": 2, "batch_size": 4, "rounds": rounds, "steps_per_round": steps,
+              "cpu": device_name("cpu"), "threads": 2, "batch_size": 4, "rounds": rounds, "steps_per_round": steps,
               "git": metrics.git_info(), "created_at": metrics.utc_now(), "wall_s": round(time.time() - t0),
               "models": res}
     atomic_write_json(Path(out_path), record)
