@@ -31,3 +31,12 @@ for o in model.head.search_range=1.0 model.head.templates=false model.head.bin_w
   python -m bench.train $COMMON seed=0 $o
 done
 python -m bench.leaderboard results_dir=$R
+# 2026-12-24 16:42-17:41 UTC (at f0f5520, on a new machine: 2-core AMD EPYC with AVX2 only): two
+# queues popping from one list (seed 1 of bin_width, search_range, templates, bin_yaw, then seed 2
+# of each), stopped after the first two runs (the rest would not finish before the session's end;
+# checkpoints do not outlive a machine); an earlier start of bin_width seed 1 (16:22, on the
+# previous machine) was lost with it and trained again from the start:
+python -m bench.train $COMMON seed=1 model.head.bin_width=0.4 &
+python -m bench.train $COMMON seed=1 model.head.search_range=1.0
+wait
+python -m bench.leaderboard results_dir=$R
