@@ -12,7 +12,7 @@ import torch
 
 from bench.loop import checkpoint as ckpt
 from bench.loop.checkpoint import load_weights
-from bench.loop.timing import cpu_isa, device_name, measure_speed
+from bench.loop.timing import cpu_flags, cpu_isa, device_name, has_bf16_units, measure_speed
 from models.build import build_detector, compose_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,6 +53,9 @@ def test_device_name_says_the_cpu_vector_isa() -> None:
     assert device_name("cpu").endswith(f"torch threads, {cpu_isa(_cpu_flags())})")
     assert cpu_isa(set()) == isa
     assert cpu_isa({"avx512_bf16", "amx_tile", "sse2"}) == f"{isa} + AVX512-BF16 + AMX"
+    assert (cpu_flags() or set()) == _cpu_flags()
+    assert has_bf16_units({"avx512_bf16"}) and has_bf16_units({"amx_tile", "avx2"})
+    assert not has_bf16_units({"avx2", "avx512f", "avx512_vnni"})
 
 
 def _cpu_flags() -> set[str]:

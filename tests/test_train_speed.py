@@ -195,7 +195,7 @@ def test_bf16_auto_takes_bf16_only_when_measured_faster(tiny_detector, monkeypat
 
     monkeypatch.setattr(T, "benchmark", fake_benchmark)
     auto = T.SpeedOptions(batch_targets=True, auto_bf16=True)
-    got, rec = T.resolve_auto(tiny_detector, _one_batch, auto, "cpu")
+    got, rec = T.resolve_auto(tiny_detector, _one_batch, auto, "cpu", flags={"avx512_bf16"})
     assert seen["variants"] == {"fp32": T.SpeedOptions(batch_targets=True),
                                 "bf16": T.SpeedOptions(("backbone",), batch_targets=True)}
     assert rec["measured"] and rec["chose_bf16"] is chosen and rec["speedup_median"] == speedup
@@ -205,7 +205,8 @@ def test_bf16_auto_takes_bf16_only_when_measured_faster(tiny_detector, monkeypat
 
 def test_bf16_auto_measures_on_copies_and_skips_where_bf16_cannot_apply(tiny_detector):
     before = {k: v.clone() for k, v in tiny_detector.state_dict().items()}
-    got, rec = T.resolve_auto(tiny_detector, _one_batch, T.SpeedOptions(auto_bf16=True), "cpu", rounds=1, steps=1)
+    got, rec = T.resolve_auto(tiny_detector, _one_batch, T.SpeedOptions(auto_bf16=True), "cpu", rounds=1, steps=1,
+                              flags={"amx_tile"})
     assert rec["measured"] and set(rec["step_s_median"]) == {"fp32", "bf16"} and len(rec["speedup_per_round"]) == 1
     assert got.bf16_stages == (("backbone",) if rec["chose_bf16"] else ())
     assert all(torch.equal(v, tiny_detector.state_dict()[k]) for k, v in before.items())   # the model is untouched
@@ -215,6 +216,23 @@ def test_bf16_auto_measures_on_copies_and_skips_where_bf16_cannot_apply(tiny_det
 
     got, rec = T.resolve_auto(tiny_detector, no_batches, T.SpeedOptions(auto_bf16=True), "cuda")
     assert got == T.SpeedOptions() and rec["measured"] is False and "CUDA" in rec["reason"]
+
+
+def test_bf16_auto_gives_float32_unmeasured_on_a_cpu_without_bf16_units(tiny_detector, monkeypatch):
+    def no_batches():
+        raise AssertionError("a CPU without bf16 units is not probed: no batch may be read")
+
+    auto = T.SpeedOptions(batch_targets=True, auto_bf16=True)
+    got, rec = T.resolve_auto(tiny_detector, no_batches, auto, "cpu", flags={"avx2", "avx512f"})
+    assert got == T.SpeedOptions(batch_targets=True) and rec["measured"] is False and not rec["chose_bf16"]
+    assert "no bf16 units" in rec["reason"]
+    # flags that cannot be read (not Linux) say nothing: the probe measures as before
+    monkeypatch.setattr(T, "cpu_flags", lambda: None)
+    monkeypatch.setattr(T, "benchmark", lambda *a, **k: {"variants": {
+        "fp32": {"step_s_median": 1.0, "speedup_vs_baseline": {"median": 1.0, "per_round": [1.0]}},
+        "bf16": {"step_s_median": 0.5, "speedup_vs_baseline": {"median": 2.0, "per_round": [2.0]}}}})
+    got, rec = T.resolve_auto(tiny_detector, _one_batch, auto, "cpu")
+    assert rec["measured"] and rec["chose_bf16"] and got.bf16_stages == ("backbone",)
 
 
 def test_a_resumed_auto_run_keeps_the_precision_it_started_with(tiny_detector):

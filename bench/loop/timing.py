@@ -188,19 +188,31 @@ def device_name(device: str) -> str:
     if device.startswith("cuda") and torch.cuda.is_available():
         return torch.cuda.get_device_name(torch.device(device))
 
-    cpu, flags = platform.processor() or platform.machine(), set()
+    cpu = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                elif line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    break
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
     except OSError:
         pass
     return (f"{cpu} ({psutil.cpu_count(logical=True)} logical cores, {torch.get_num_threads()} torch threads, "
-            f"{cpu_isa(flags)})")
+            f"{cpu_isa(cpu_flags() or set())})")
+
+
+def cpu_flags() -> set[str] | None:
+    """The CPU's feature flags as Linux lists them (``/proc/cpuinfo``), or None where they
+    cannot be read (another OS): callers then know nothing, not that a feature is absent."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((set(line.split(":", 1)[1].split()) for line in f if line.startswith("flags")), None)
+    except OSError:
+        return None
+
+
+def has_bf16_units(flags: set[str]) -> bool:
+    """Whether the CPU multiplies bf16 natively (AVX512-BF16 or AMX): without them bf16 matmuls
+    and convolutions are emulated, and measured 5-8x slower than float32 a training step
+    (results/benchmarks/train_speed/before_after_amd_epyc_avx2_2026-12-24.json)."""
+    return bool({"avx512_bf16", "amx_tile"} & flags)
 
 
 def cpu_isa(flags: set[str]) -> str:

@@ -44,6 +44,7 @@ from bench.data.default import ensure_dataset
 from bench.io_atomic import atomic_write_json
 from bench.loop import engine, metrics, seeding
 from bench.loop.engine import build_optimizer
+from bench.loop.timing import cpu_flags, has_bf16_units
 from models.build import build_detector
 
 STAGES = ("encoder", "backbone", "head")
@@ -126,13 +127,16 @@ def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
 
 
 def resolve_auto(model: nn.Module, batches: Callable[[], Sequence[Any]], options: SpeedOptions, device: str,
-                 rounds: int = 4, steps: int = 2) -> tuple[SpeedOptions, dict[str, Any]]:
+                 rounds: int = 4, steps: int = 2,
+                 flags: set[str] | None = None) -> tuple[SpeedOptions, dict[str, Any]]:
     """``bf16_stages=auto`` decided on this machine: :data:`AUTO_BF16_STAGES` in bf16 when the
     interleaved timing (:func:`benchmark`: ``rounds`` rounds of ``steps`` steps, on copies of
     ``model``, over the batches that ``batches()`` returns) gives a median speed-up of at least
     :data:`AUTO_MIN_SPEEDUP`; ``batches`` is called only when there is something to measure.
 
-    ``model`` is left as it was (its copies train). Returns the resolved options and what was
+    ``model`` is left as it was (its copies train). A CPU whose flags (``flags``, by default
+    :func:`bench.loop.timing.cpu_flags`) show no bf16 units is given float32 unmeasured: there
+    the probe's minute would only confirm a slowdown. Returns the resolved options and what was
     measured (metrics.json ``train.speed.bf16_auto``).
     """
     base = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
@@ -141,6 +145,11 @@ def resolve_auto(model: nn.Module, batches: Callable[[], Sequence[Any]], options
         return base, {**record, "measured": False, "chose_bf16": False,
                       "reason": "bf16 training autocast applies to a float32 detector on the CPU only "
                                 "(CUDA: train.amp)"}
+    flags = cpu_flags() if flags is None else flags
+    if flags is not None and not has_bf16_units(flags):
+        return base, {**record, "measured": False, "chose_bf16": False,
+                      "reason": "this CPU has no bf16 units (no AVX512-BF16 or AMX in its flags): "
+                                "bf16 would be emulated, slower than float32"}
     data = list(batches())
     fast = SpeedOptions(AUTO_BF16_STAGES, options.channels_last, options.batch_targets)
     res = benchmark(model, data, {"fp32": base, "bf16": fast}, rounds=rounds, steps=steps,
