@@ -12,7 +12,7 @@ import torch
 
 from bench.loop import checkpoint as ckpt
 from bench.loop.checkpoint import load_weights
-from bench.loop.timing import cpu_flags, cpu_isa, device_name, has_bf16_units, measure_speed
+from bench.loop.timing import cpu_flags, cpu_isa, cpuinfo, device_name, has_bf16_units, measure_speed
 from models.build import build_detector, compose_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -51,6 +51,9 @@ def test_device_name_says_the_cpu_vector_isa() -> None:
     speeds: the name a timing carries says which; the bf16 units are named from the flags."""
     isa = torch.backends.cpu.get_cpu_capability()
     assert device_name("cpu").endswith(f"torch threads, {cpu_isa(_cpu_flags())})")
+    info = cpuinfo()
+    if info is not None and "cpu family" in info:   # x86 Linux: the generation is named too
+        assert f", family {info['cpu family']} model {info['model']} (" in device_name("cpu")
     assert cpu_isa(set()) == isa
     assert cpu_isa({"avx512_bf16", "amx_tile", "sse2"}) == f"{isa} + AVX512-BF16 + AMX"
     assert (cpu_flags() or set()) == _cpu_flags()

@@ -184,28 +184,38 @@ def measure_speed(detector: nn.Module, clouds: Sequence[Tensor], device: str, wa
 
 
 def device_name(device: str) -> str:
-    """A human name of the device timings were taken on (GPU model, or CPU model and cores)."""
+    """A human name of the device timings were taken on (GPU model, or CPU model and cores).
+
+    A CPU is named with its family and model numbers where Linux gives them: virtual machines
+    often show only "AMD EPYC", and EPYCs of three generations (AVX2 only; AVX-512 with
+    AVX512-BF16, two of them) stepped up to 4x apart on this project's code."""
     if device.startswith("cuda") and torch.cuda.is_available():
         return torch.cuda.get_device_name(torch.device(device))
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    except OSError:
-        pass
+    info = cpuinfo() or {}
+    cpu = info.get("model name") or platform.processor() or platform.machine()
+    if "cpu family" in info and "model" in info:
+        cpu += f", family {info['cpu family']} model {info['model']}"
     return (f"{cpu} ({psutil.cpu_count(logical=True)} logical cores, {torch.get_num_threads()} torch threads, "
             f"{cpu_isa(cpu_flags() or set())})")
+
+
+def cpuinfo() -> dict[str, str] | None:
+    """The first processor's fields in ``/proc/cpuinfo`` (``model name``, ``cpu family``,
+    ``model``, ``flags``, ...), or None where there is no such file (another OS)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            text = f.read()
+    except OSError:
+        return None
+    fields = (line.split(":", 1) for line in text.split("\n\n", 1)[0].splitlines() if ":" in line)
+    return {k.strip(): v.strip() for k, v in fields}
 
 
 def cpu_flags() -> set[str] | None:
     """The CPU's feature flags as Linux lists them (``/proc/cpuinfo``), or None where they
     cannot be read (another OS): callers then know nothing, not that a feature is absent."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next((set(line.split(":", 1)[1].split()) for line in f if line.startswith("flags")), None)
-    except OSError:
-        return None
+    flags = (cpuinfo() or {}).get("flags")
+    return None if flags is None else set(flags.split())
 
 
 def has_bf16_units(flags: set[str]) -> bool:
