@@ -187,8 +187,8 @@ def device_name(device: str) -> str:
     """A human name of the device timings were taken on (GPU model, or CPU model and cores).
 
     A CPU is named with its family and model numbers where Linux gives them: virtual machines
-    often show only "AMD EPYC", and EPYCs of three generations (AVX2 only; AVX-512 with
-    AVX512-BF16, two of them) stepped up to 4x apart on this project's code."""
+    often show only "AMD EPYC", and two of them (AVX2 only, and AVX-512 with AVX512-BF16)
+    stepped 3-4x apart on this project's code."""
     if device.startswith("cuda") and torch.cuda.is_available():
         return torch.cuda.get_device_name(torch.device(device))
     info = cpuinfo() or {}
