@@ -40,3 +40,14 @@ python -m bench.train $COMMON seed=1 model.head.bin_width=0.4 &
 python -m bench.train $COMMON seed=1 model.head.search_range=1.0
 wait
 python -m bench.leaderboard results_dir=$R
+# 2026-12-24 18:27-20:10 UTC (at 780d375, then 06294af-37a7cf9 for the seed-2 runs: changes to the
+# CPU's name in timings and to bf16_stages=auto, neither in train=cpu's fp32 path), on a new machine
+# (2-core AMD EPYC, family 26 model 2, AVX-512 with AVX512-BF16): two queues popping from one list
+# (/work/logs/queue.sh, not committed: each line below run by whichever queue was free), one
+# torch thread a run:
+for o in "seed=1 model.head.templates=false" "seed=1 model.head.bin_yaw=30" \
+         "seed=2 model.head.bin_width=0.4" "seed=2 model.head.search_range=1.0" \
+         "seed=2 model.head.templates=false" "seed=2 model.head.bin_yaw=30"; do
+  python -m bench.train $COMMON $o    # two at a time
+done
+python -m bench.leaderboard results_dir=$R
