@@ -158,3 +158,25 @@ def test_voxel_key_sort(benchmark, points, impl):
     sort = (lambda: stable_argsort(keys, 432 * 496 + 1)) if impl == "radix" else \
         (lambda: torch.sort(keys, stable=True).indices)
     assert torch.equal(benchmark(sort), torch.sort(keys, stable=True).indices)
+
+
+# SeSame's segmentation network on a whole 360-degree KITTI cloud (its painting stage): eval-mode
+# predict classifies the points inside the front-facing range alone; "all points" is the same
+# network classifying every point (forward's logits), the path before 2026-12-24.
+def _segmenter():
+    torch.manual_seed(0)
+    return build_detector(compose_model("seg_pillar_cpu")).eval()
+
+
+@pytest.mark.benchmark(group="segment-kitti-360")
+def test_segment_predict_in_range_points(benchmark, points):
+    net = _segmenter()
+    out = torch.no_grad()(benchmark)(net.predict, [points])
+    assert out[0].shape == (len(points),)
+
+
+@pytest.mark.benchmark(group="segment-kitti-360")
+def test_segment_classify_all_points(benchmark, points):
+    net = _segmenter()
+    out = torch.no_grad()(benchmark)(lambda p: net.decode(p, *net._logits(p)), [points])
+    assert out[0].shape == (len(points),)

@@ -70,6 +70,12 @@ def test_shapes_out_of_range_points_and_construction_errors():
     pred = net.eval().predict([a, b])
     assert [p.shape for p in pred] == [(300,), (52,)] and pred[0].dtype == torch.int64
     assert pred[1][-2:].tolist() == [0, 0]                  # no cell: background
+    # eval mode classifies the in-range points alone: the same classes as forward's logits
+    far = torch.rand(400, 4) * torch.tensor([60.0, 60.0, 4.0, 1.0]) - torch.tensor([30.0, 30.0, 3.0, 0.0])
+    full = net.decode([a, far], *net._logits([a, far]))
+    got = net.predict([a, far])
+    assert all(torch.equal(g, f) for g, f in zip(got, full))
+    assert len(set(got[0].tolist())) > 1 and (got[1] == 0).sum() > 0   # a real mix, not all background
     with pytest.raises(ValueError, match=r"class_weights=\[1.0, 2.0\] has 2 values for 4 classes"):
         build_detector(compose_model("seg_pillar_cpu", SMALL + ["model.segmenter.class_weights=[1.0,2.0]"]))
     with pytest.raises(ValueError, match="encoder.out_channels=32 does not match backbone.in_channels=8"):

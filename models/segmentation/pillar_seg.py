@@ -93,12 +93,17 @@ class PillarSegmenter(nn.Module):
         """(B, C_bev, H / s, W / s): the BEV map the points read (voxelize -> encode -> backbone)."""
         return self.backbone(self.encoder(self.voxelizer(points)))
 
-    def classify(self, points: Sequence[Tensor], bev: Tensor) -> tuple[Tensor, Tensor]:
+    def classify(self, points: Sequence[Tensor], bev: Tensor, only_inside: bool = False) -> tuple[Tensor, Tensor]:
         """(sum N_i, K) logits in the order of ``cat(points)`` from each point's own MLP and its
-        cell of ``bev`` (B, C_bev, h, w), and the (N,) in-range mask."""
+        cell of ``bev`` (B, C_bev, h, w), and the (N,) in-range mask. With ``only_inside`` the
+        logits are those of the in-range points alone, (inside.sum(), K) in the same order."""
         pts, flat, inside, offset = self._cells(points)
         per_cell = bev.permute(0, 2, 3, 1).reshape(-1, bev.shape[1])        # (B * h * w, C_bev)
-        cell_feat = per_cell.index_select(0, flat) * inside[:, None].to(bev.dtype)
+        if only_inside:
+            keep = inside.nonzero().squeeze(1)
+            pts, offset, cell_feat = pts[keep], offset[keep], per_cell.index_select(0, flat[keep])
+        else:
+            cell_feat = per_cell.index_select(0, flat) * inside[:, None].to(bev.dtype)
         own = self.point_mlp(torch.cat([pts[:, : self.num_point_features], offset], 1))
         return self.classifier(torch.cat([own, cell_feat], 1)), inside
 
@@ -121,8 +126,17 @@ class PillarSegmenter(nn.Module):
 
     @torch.no_grad()
     def predict(self, points: Sequence[Tensor]) -> list[Tensor]:
-        """Per cloud (N_i,) int64 classes (argmax); points outside the range are background (0)."""
-        return self.decode(points, *self._logits(points))
+        """Per cloud (N_i,) int64 classes (argmax); points outside the range are background (0).
+
+        In eval mode only the in-range points are classified: BatchNorm then acts per point, so
+        their classes are those of :meth:`forward`, and a 360-degree frame's points behind a
+        front-facing range (about half of them) cost nothing."""
+        if self.training:   # batch statistics mix every point: classify them all, as forward
+            return self.decode(points, *self._logits(points))
+        logits, inside = self.classify(points, self.bev_features(points), only_inside=True)
+        classes = torch.zeros(inside.shape, dtype=torch.long, device=inside.device)
+        classes[inside] = logits.argmax(1)
+        return list(classes.split([len(p) for p in points]))
 
     @staticmethod
     def decode(points: Sequence[Tensor], logits: Tensor, inside: Tensor) -> list[Tensor]:
