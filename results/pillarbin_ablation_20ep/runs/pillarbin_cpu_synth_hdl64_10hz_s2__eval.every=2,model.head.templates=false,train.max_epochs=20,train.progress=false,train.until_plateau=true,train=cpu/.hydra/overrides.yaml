@@ -1,0 +1,11 @@
+- model=pillarbin_cpu
+- train=cpu
+- eval.every=2
+- train.until_plateau=true
+- train.max_epochs=20
+- threads=1
+- train.progress=false
+- results_dir=results/pillarbin_ablation_20ep
+- resume=true
+- seed=2
+- model.head.templates=false
