@@ -160,23 +160,37 @@ def test_voxel_key_sort(benchmark, points, impl):
     assert torch.equal(benchmark(sort), torch.sort(keys, stable=True).indices)
 
 
-# SeSame's segmentation network on a whole 360-degree KITTI cloud (its painting stage): eval-mode
-# predict classifies the points inside the front-facing range alone; "all points" is the same
-# network classifying every point (forward's logits), the path before 2026-12-24.
+# SeSame's segmentation network on a whole 360-degree cloud (its painting stage), a simulated
+# HDL-64E frame at KITTI's density cast all round (the shared KITTI frame is velodyne_reduced,
+# cropped to the camera: nothing there to skip): eval-mode predict classifies the points inside the front-facing range
+# alone; "all points" is the same network classifying every point (forward's logits), the path
+# before 2026-12-24.
+@pytest.fixture(scope="module")
+def cloud_360() -> torch.Tensor:
+    import dataclasses
+
+    from bench.synth.generate import simulate_frame
+    from bench.synth.sensors import get_sensor
+    sensor = dataclasses.replace(get_sensor("hdl64_10hz"), azimuth_fov_deg=360.0)   # the preset casts 162 deg
+    return torch.from_numpy(simulate_frame(0, sensor, seed=0).scan.points[:, :4].copy())
+
+
 def _segmenter():
     torch.manual_seed(0)
     return build_detector(compose_model("seg_pillar_cpu")).eval()
 
 
-@pytest.mark.benchmark(group="segment-kitti-360")
-def test_segment_predict_in_range_points(benchmark, points):
+@pytest.mark.benchmark(group="segment-360")
+def test_segment_predict_in_range_points(benchmark, cloud_360):
     net = _segmenter()
-    out = torch.no_grad()(benchmark)(net.predict, [points])
-    assert out[0].shape == (len(points),)
+    inside = int(net._cells([cloud_360])[2].sum())
+    assert len(cloud_360) > 50_000 and inside < 0.8 * len(cloud_360)   # a 360-degree cloud
+    out = torch.no_grad()(benchmark)(net.predict, [cloud_360])
+    assert out[0].shape == (len(cloud_360),)
 
 
-@pytest.mark.benchmark(group="segment-kitti-360")
-def test_segment_classify_all_points(benchmark, points):
+@pytest.mark.benchmark(group="segment-360")
+def test_segment_classify_all_points(benchmark, cloud_360):
     net = _segmenter()
-    out = torch.no_grad()(benchmark)(lambda p: net.decode(p, *net._logits(p)), [points])
-    assert out[0].shape == (len(points),)
+    out = torch.no_grad()(benchmark)(lambda p: net.decode(p, *net._logits(p)), [cloud_360])
+    assert out[0].shape == (len(cloud_360),)
