@@ -196,7 +196,7 @@ def device_name(device: str) -> str:
     if "cpu family" in info and "model" in info:
         cpu += f", family {info['cpu family']} model {info['model']}"
     return (f"{cpu} ({psutil.cpu_count(logical=True)} logical cores, {torch.get_num_threads()} torch threads, "
-            f"{cpu_isa(cpu_flags() or set())})")
+            f"{cpu_isa(set(info.get('flags', '').split()))})")
 
 
 def cpuinfo() -> dict[str, str] | None:
