@@ -11,9 +11,13 @@ Under the default ``--benchmark-disable`` each body runs once as a test (shapes 
 """
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
+from bench.synth.generate import simulate_frame
+from bench.synth.sensors import get_sensor
 from models.build import build_detector, compose_model
 from models.encoders import voxelize
 from models.encoders.voxelize import Voxelizer
@@ -160,17 +164,13 @@ def test_voxel_key_sort(benchmark, points, impl):
     assert torch.equal(benchmark(sort), torch.sort(keys, stable=True).indices)
 
 
-# SeSame's segmentation network on a whole 360-degree cloud (its painting stage), a simulated
+# SeSame's segmentation network on a whole 360-degree cloud (its painting stage): a simulated
 # HDL-64E frame at KITTI's density cast all round (the shared KITTI frame is velodyne_reduced,
-# cropped to the camera: nothing there to skip): eval-mode predict classifies the points inside the front-facing range
-# alone; "all points" is the same network classifying every point (forward's logits), the path
-# before 2026-12-24.
+# cropped to the camera: nothing there to skip). Eval-mode predict classifies the points inside
+# the front-facing range alone; "all points" is the same network classifying every point
+# (forward's logits), the path before 2026-12-24.
 @pytest.fixture(scope="module")
 def cloud_360() -> torch.Tensor:
-    import dataclasses
-
-    from bench.synth.generate import simulate_frame
-    from bench.synth.sensors import get_sensor
     sensor = dataclasses.replace(get_sensor("hdl64_10hz"), azimuth_fov_deg=360.0)   # the preset casts 162 deg
     return torch.from_numpy(simulate_frame(0, sensor, seed=0).scan.points[:, :4].copy())
 
