@@ -17,6 +17,7 @@ from models.pv_rcnn_pp.detector import PVRCNNPlusPlus
 from models.pv_rcnn_pp.keypoints import KeypointForegroundHead, Keypoints, bilinear_bev, points_near_rois, sector_fps
 from models.pv_rcnn_pp.openpcdet import check_against, map_openpcdet_state_dict
 from models.pv_rcnn_pp.vector_pool import (
+    _smallest_per_centre,
     cube_neighbors,
     cube_pairs,
     local_interpolation,
@@ -122,6 +123,24 @@ def test_cube_pairs_in_runs_of_centres_equal_all_at_once():
     for budget in (1, 50, 777):
         runs = cube_pairs(q, s, 0.6, budget=budget)
         assert torch.equal(runs[0], whole[0]) and torch.equal(runs[1], whole[1])
+    for cells in (1, 3):                         # coarser or finer cells: the same pairs
+        other = cube_pairs(q, s, 0.6, cells_per_cube=cells)
+        assert torch.equal(other[0], whole[0]) and torch.equal(other[1], whole[1])
+    qi, pj = cube_pairs(q, s, 0.6, by_point=False)   # by centre only: the same set
+    assert bool((qi[1:] >= qi[:-1]).all())
+    assert torch.equal(torch.sort(qi * len(s) + pj).values, whole[0] * len(s) + whole[1])
+
+
+def test_cube_pairs_keeps_points_on_the_cube_faces():
+    """Points exactly on a face (|d| == half) are inside, at every cell size, on a lattice where
+    faces and cell boundaries coincide."""
+    g = torch.arange(0, 4.01, 0.25)
+    s = torch.cartesian_prod(g, g, g[:3])
+    q = torch.tensor([[1.0, 1.0, 0.25], [2.0, 3.0, 0.0]])
+    inside = ((s[None] - q[:, None]).abs() <= 0.5).all(-1)
+    for cells in (1, 2, 3, 4):
+        qi, pj = cube_pairs(q, s, 0.5, cells_per_cube=cells)
+        assert torch.equal(torch.stack([qi, pj]), torch.stack(torch.nonzero(inside, as_tuple=True)))
 
 
 def test_cube_neighbors_first_keeps_the_lowest_indices():
@@ -135,6 +154,43 @@ def test_cube_neighbors_first_keeps_the_lowest_indices():
     assert (valid.sum(1) == 5).any() and (inside.sum(1) > 5).any()     # the cap binds somewhere
     with pytest.raises(ValueError, match="order='far'"):
         cube_neighbors(q, s, 0.5, order="far")
+
+
+def _sorted_neighbors(q, s, half, k):
+    """The old selection, spelled out: every in-cube pair by centre then index, stable-sorted by
+    distance, then stably by centre; the first k of each centre."""
+    qi, pj = torch.nonzero(((s[None] - q[:, None]).abs() <= half).all(-1), as_tuple=True)
+    d2 = ((s[pj] - q[qi]) ** 2).sum(-1)
+    by = torch.sort(d2, stable=True).indices
+    by = by[torch.sort(qi[by], stable=True).indices]
+    return [pj[by][qi[by] == i][:k].tolist() for i in range(len(q))]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cube_neighbors_nearest_breaks_ties_by_the_lower_index(dtype):
+    """On a lattice many support points are equally far from a centre; the k kept (and their order)
+    are those of a stable sort by distance, ties to the lower index, in float32 (the float-bits key)
+    and float64 (the rank key) alike."""
+    g = torch.arange(0, 3.0, 0.5, dtype=dtype)
+    s = torch.cartesian_prod(g, g, g)[torch.randperm(216, generator=torch.Generator().manual_seed(3))]
+    q = torch.tensor([[1.0, 1.0, 1.0], [0.5, 1.5, 1.0], [1.25, 0.75, 1.0], [9.0, 9.0, 9.0]], dtype=dtype)
+    idx, valid = cube_neighbors(q, s, 0.75, max_neighbors=7)
+    want = _sorted_neighbors(q, s, 0.75, 7)
+    assert [idx[i][valid[i]].tolist() for i in range(len(q))] == want
+    assert not valid[3].any() and (idx[3] == 0).all()                      # no neighbour: zeros
+    d = ((s[idx[0]] - q[0]) ** 2).sum(-1)
+    assert bool((d[:-1] == d[1:]).any())                                    # ties did occur
+
+
+def test_smallest_per_centre_in_chunks_equals_one_table():
+    qi = torch.tensor([0, 0, 0, 1, 3, 3, 3, 3, 4])
+    key = torch.tensor([5, 1, 9, 4, 8, 2, 7, 3, 6])
+    whole = _smallest_per_centre(qi, key, 6, 3)
+    assert whole[0][0].tolist() == [1, 0, 2] and whole[0][3].tolist() == [5, 7, 6]
+    assert whole[1].sum(1).tolist() == [3, 1, 0, 3, 1, 0]
+    for budget in (1, 4, 9):
+        part = _smallest_per_centre(qi, key, 6, 3, budget=budget)
+        assert torch.equal(part[1], whole[1]) and torch.equal(part[0][part[1]], whole[0][whole[1]])
 
 
 def test_local_interpolation_breaks_distance_ties_as_the_kernel():

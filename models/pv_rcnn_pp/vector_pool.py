@@ -45,63 +45,76 @@ def _chunks(total: int, per_row: int, budget: int = 1 << 23) -> list[tuple[int, 
     return [(s, min(s + step, total)) for s in range(0, total, step)]
 
 
-def cube_pairs(centers: Tensor, points: Tensor, half: float, budget: int = 1 << 24) -> tuple[Tensor, Tensor]:
+def cube_pairs(centers: Tensor, points: Tensor, half: float, budget: int = 1 << 24,
+               by_point: bool = True, cells_per_cube: int = 2) -> tuple[Tensor, Tensor]:
     """Every (centre, point) pair with the point inside the axis-aligned cube of half-size
     ``half`` around the centre (|dx|, |dy|, |dz| <= half, as OpenPCDet's cube test).
 
-    Points are hashed into cells of side ``2 * half``, so a cube overlaps at most 2 x 2 x 2 cells;
-    only the points of those cells are tested (no (M, N) temporary), and the candidates are
-    formed for runs of centres of about ``budget`` candidates at a time (RoI grids crowded on the
-    keypoints near proposals reach hundreds of millions of candidates otherwise).
+    Points are hashed into cells of side ``2 * half / cells_per_cube``; only the points of the
+    cells a cube overlaps are tested (no (M, N) temporary). Finer cells test fewer candidates
+    (about ``((s + 1) / s) ** 3`` times the pairs for ``s`` cells per cube side: 8x at 1, 3.4x at
+    2) at the price of more cells to look up. Each cube's cell range is taken with a margin of a
+    few float ulps and tested exactly afterwards, so rounding at a cell boundary cannot drop a
+    pair. Candidates are formed for runs of centres of about ``budget`` at a time (RoI grids
+    crowded on the keypoints near proposals reach hundreds of millions of candidates otherwise).
 
     Args:
         centers: (M, 3); points: (N, 3).
+        by_point: order each centre's pairs by point index (else by cell, then point index:
+            enough for callers that do not depend on the order, and one sort of the pairs less).
     Returns:
-        (P,) centre index and (P,) point index of the pairs, by centre then point index.
+        (P,) centre index and (P,) point index of the pairs, by centre (then point index when
+        ``by_point``).
     """
     empty = centers.new_zeros(0, dtype=torch.long)
     if centers.shape[0] == 0 or points.shape[0] == 0:
         return empty, empty
-    side = 2.0 * half
-    origin = torch.minimum(points.min(0).values, centers.min(0).values - half)
+    side = 2.0 * half / cells_per_cube
+    margin = 1e-5 * max(abs(half), 1e-3)
+    origin = torch.minimum(points.min(0).values, centers.min(0).values - half - margin)
     pc = torch.floor((points - origin) / side).long()                                # (N, 3)
     dims = pc.max(0).values + 1
     key = (pc[:, 0] * dims[1] + pc[:, 1]) * dims[2] + pc[:, 2]
     sorted_key, order = torch.sort(key, stable=True)
-    corner = torch.floor((centers - half - origin) / side).long()                     # (M, 3)
-    shift = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], device=centers.device)
-    cells = corner[:, None, :] + shift[None]                                          # (M, 8, 3)
-    inside = ((cells >= 0) & (cells < dims)).all(-1)
+    lo_cell = torch.floor((centers - half - margin - origin) / side).long()           # (M, 3)
+    hi_cell = torch.floor((centers + half + margin - origin) / side).long()
+    span = cells_per_cube + 2                  # the most cells a cube (with margin) can touch
+    r = torch.arange(span, device=centers.device)
+    shift = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)      # (S, 3)
+    S = shift.shape[0]
+    cells = lo_cell[:, None, :] + shift[None]                                         # (M, S, 3)
+    inside = ((cells <= hi_cell[:, None, :]) & (cells >= 0) & (cells < dims)).all(-1)
     ckey = ((cells[..., 0] * dims[1] + cells[..., 1]) * dims[2] + cells[..., 2]).reshape(-1)
     lo = torch.searchsorted(sorted_key, ckey, side="left")
-    cnt = (torch.searchsorted(sorted_key, ckey, side="right") - lo) * inside.reshape(-1)   # (M * 8,)
-    per_centre = cnt.view(-1, 8).sum(1).cumsum(0)
+    cnt = (torch.searchsorted(sorted_key, ckey, side="right") - lo) * inside.reshape(-1)   # (M * S,)
+    per_centre = cnt.view(-1, S).sum(1).cumsum(0)
     qis, pjs = [], []
     start = 0
     while start < centers.shape[0]:
         before = int(per_centre[start - 1]) if start else 0
         end = max(start + 1, int(torch.searchsorted(per_centre, before + budget, side="right")))
-        q, p = _pairs_of_slots(cnt[start * 8:end * 8], lo[start * 8:end * 8], order)
+        q, p = _pairs_of_slots(cnt[start * S:end * S], lo[start * S:end * S], order, S)
         q = q + start
         keep = ((points[p] - centers[q]).abs() <= half).all(-1)
         qis.append(q[keep]), pjs.append(p[keep])
         start = end
     qi, pj = torch.cat(qis), torch.cat(pjs)
-    # Order by centre, then point index (what the selection rules below rely on); runs are in
-    # centre order already.
+    if not by_point:
+        return qi, pj                           # runs, and slots within a run, are in centre order
     perm = torch.sort(qi * points.shape[0] + pj).indices
     return qi[perm], pj[perm]
 
 
-def _pairs_of_slots(cnt: Tensor, lo: Tensor, order: Tensor) -> tuple[Tensor, Tensor]:
-    """Candidate (centre, point) pairs of a run of (centre, cell) slots, 8 per centre: slot s
-    holds ``cnt[s]`` points, ``order[lo[s]:lo[s] + cnt[s]]``. Centres counted from the run's first."""
+def _pairs_of_slots(cnt: Tensor, lo: Tensor, order: Tensor, per_centre: int) -> tuple[Tensor, Tensor]:
+    """Candidate (centre, point) pairs of a run of (centre, cell) slots, ``per_centre`` per
+    centre: slot s holds ``cnt[s]`` points, ``order[lo[s]:lo[s] + cnt[s]]``. Centres counted from
+    the run's first."""
     total = int(cnt.sum())
     if total == 0:
         return cnt.new_zeros(0), cnt.new_zeros(0)
     slot = torch.repeat_interleave(torch.arange(cnt.numel(), device=cnt.device), cnt)
     within = torch.arange(total, device=cnt.device) - torch.repeat_interleave(cnt.cumsum(0) - cnt, cnt)
-    return slot // 8, order[lo[slot] + within]
+    return slot // per_centre, order[lo[slot] + within]
 
 
 NEIGHBOR_ORDERS = ("nearest", "first")
@@ -121,25 +134,52 @@ def cube_neighbors(centers: Tensor, points: Tensor, half: float, max_neighbors: 
     M = centers.shape[0]
     if order not in NEIGHBOR_ORDERS:
         raise ValueError(f"cube_neighbors: order={order!r}: choose from {NEIGHBOR_ORDERS}")
-    qi, pj = cube_pairs(centers, points, half)
+    # One int64 key a pair orders each centre's candidates, ties going to the lower point index (the
+    # kernel's strict comparisons): the index itself ("first"); for "nearest" the squared
+    # distance's float32 bits (which order as the values do, for values >= 0) above the index,
+    # or, in other dtypes, the distance's rank in a stable sort of the index-ordered pairs.
+    float_bits = order == "nearest" and points.dtype == torch.float32
+    qi, pj = cube_pairs(centers, points, half, by_point=not float_bits)
     if qi.numel() == 0:
         return centers.new_zeros((M, 0), dtype=torch.long), centers.new_zeros((M, 0), dtype=torch.bool)
     if order == "first":
-        by_centre = torch.argsort(qi * points.shape[0] + pj)                            # centre, then index
+        key = pj
     else:
         d2 = ((points[pj] - centers[qi]) ** 2).sum(-1)
-        by_dist = torch.sort(d2, stable=True).indices
-        by_centre = by_dist[torch.sort(qi[by_dist], stable=True).indices]           # centre, then distance
-    qi, pj = qi[by_centre], pj[by_centre]
+        if float_bits:
+            key = (d2.view(torch.int32).long() << 32) | pj
+        else:
+            key = torch.empty_like(pj)
+            key[torch.sort(d2, stable=True).indices] = torch.arange(pj.numel(), device=pj.device)
+    pair, valid = _smallest_per_centre(qi, key, M, int(max_neighbors))
+    return pj[pair].masked_fill(~valid, 0), valid
+
+
+def _smallest_per_centre(qi: Tensor, key: Tensor, M: int, k: int, budget: int = 1 << 23) -> tuple[Tensor, Tensor]:
+    """Per centre the pairs of the ``k`` smallest keys, ascending: (M, K) indices into the pairs
+    and (M, K) valid, K = min(k, the largest count). Keys are unique within a centre (so the
+    order is exact) and ``qi`` is non-decreasing. Each centre's keys are laid out in a row of a
+    (centres, largest count) table and ``topk`` picks from it (linear in the row, where sorting
+    every pair by its key costs two sorts of all pairs); the rows go in chunks of about ``budget``
+    table cells."""
     count = torch.bincount(qi, minlength=M)
-    rank = torch.arange(qi.numel(), device=qi.device) - (count.cumsum(0) - count)[qi]
-    k = min(int(max_neighbors), int(count.max()))
-    keep = rank < k
-    idx = torch.zeros((M, k), dtype=torch.long, device=centers.device)
-    valid = torch.zeros((M, k), dtype=torch.bool, device=centers.device)
-    idx[qi[keep], rank[keep]] = pj[keep]
-    valid[qi[keep], rank[keep]] = True
-    return idx, valid
+    C = int(count.max())
+    k = min(k, C)
+    first = count.cumsum(0) - count
+    pos = torch.arange(qi.numel(), device=qi.device) - first[qi]
+    big = torch.iinfo(torch.long).max
+    pair = torch.zeros((M, k), dtype=torch.long, device=qi.device)
+    valid = torch.zeros((M, k), dtype=torch.bool, device=qi.device)
+    bounds = torch.cat([first, first.new_tensor([qi.numel()])])
+    for s, e in _chunks(M, C, budget):
+        lo, hi = int(bounds[s]), int(bounds[e])
+        rows, cols = qi[lo:hi] - s, pos[lo:hi]
+        table = torch.full((e - s, C), big, dtype=torch.long, device=qi.device)
+        table[rows, cols] = key[lo:hi]
+        vals, at = table.topk(k, dim=1, largest=False, sorted=True)
+        valid[s:e] = vals != big
+        pair[s:e] = (first[s:e, None] + at).clamp(max=qi.numel() - 1)
+    return pair, valid
 
 
 def sub_voxel_centres(num_voxels: Sequence[int], radius: float, device: torch.device | str = "cpu") -> Tensor:
