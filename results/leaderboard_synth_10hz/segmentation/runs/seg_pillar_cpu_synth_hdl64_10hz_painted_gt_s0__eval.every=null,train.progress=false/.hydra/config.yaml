@@ -124,6 +124,7 @@ dataset:
     num_frames: 800
     sensor: hdl64_10hz
     seed: 0
+    beam_order: top_first
   velodyne_dir: velodyne_painted_gt
   num_features: 8
   fov_only: true
@@ -175,8 +176,8 @@ dataset:
     labels_dir: labels
     source_velodyne_dir: velodyne
 train:
-  name: cpu
-  epochs: 5
+  name: quickstart
+  epochs: 6
   batch_size: 4
   num_workers: 1
   drop_last: true
@@ -198,8 +199,8 @@ train:
   amp_dtype: float16
   keep_checkpoints: 2
   speed:
-    bf16_stages: []
-    channels_last: false
+    bf16_stages: auto
+    channels_last: true
     batch_targets: false
   until_plateau: false
   max_epochs: null

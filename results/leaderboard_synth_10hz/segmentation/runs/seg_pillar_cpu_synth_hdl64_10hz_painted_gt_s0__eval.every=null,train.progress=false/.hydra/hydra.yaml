@@ -118,8 +118,8 @@ hydra:
     - eval.every=null
     - threads=1
     - train.progress=false
-    - resume=true
     - results_dir=results/leaderboard_synth_10hz/segmentation
+    - resume=true
   job:
     name: train
     chdir: false
@@ -151,7 +151,7 @@ hydra:
     output_dir: /work/main/results/leaderboard_synth_10hz/segmentation/runs/seg_pillar_cpu_synth_hdl64_10hz_painted_gt_s0__eval.every=null,train.progress=false
     choices:
       experiment: null
-      train: cpu
+      train: quickstart
       dataset: synth_painted_gt
       model: seg_pillar_cpu
       hydra/env: default

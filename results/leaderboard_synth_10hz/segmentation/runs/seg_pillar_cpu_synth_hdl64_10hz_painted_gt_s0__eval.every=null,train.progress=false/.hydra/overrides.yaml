@@ -4,5 +4,5 @@
 - eval.every=null
 - threads=1
 - train.progress=false
-- resume=true
 - results_dir=results/leaderboard_synth_10hz/segmentation
+- resume=true

@@ -1,0 +1,8 @@
+- model=seg_pillar_cpu
+- dataset=synth_painted_gt
+- seed=0
+- eval.every=null
+- threads=1
+- train.progress=false
+- resume=true
+- results_dir=results/leaderboard_synth_10hz/segmentation
