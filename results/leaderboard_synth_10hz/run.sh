@@ -178,3 +178,21 @@ python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
 # epoch 17 (after 16:30:59) and the checkpoints with it, so what it wrote to epoch 16 is committed
 # as it stood (status "running"). Finishing seed 2 means the same command on a clean folder:
 python -m bench.train model=pv_rcnn_pp_cpu seed=2 train=cpu $LONG resume=true
+# 2026-12-24 21:12 UTC (at 29657a6, then 1d80594): seed 2 from scratch on a clean folder (the lost
+# run's files moved away), one thread, on the first core; epoch 1 ran with threads=2 (hardly faster:
+# 7.6 min), then from its interrupt checkpoint with threads=1; stopped with SIGTERM at 21:44 in
+# epoch 4 and resumed at 1d80594 (the same neighbours, 1.25x a step: ../benchmarks/train_speed.md).
+python -m bench.train model=pv_rcnn_pp_cpu seed=2 train=cpu $LONG resume=true
+# Beside it on the second core: SeSame-pillar on PREDICTED semantics at the 20-epoch recipe. The
+# segmenter again at its 5-epoch recipe (the 12-21 one's checkpoint went with its machine; on
+# today's code it reaches val mIoU 61.2 where the 12-21 one had 40.9, whose record is kept in
+# segmentation/07b1f91_2026-12-21/), then seeds 0-2 of the detector on its painting.
+python -m bench.train model=seg_pillar_cpu dataset=synth_painted_gt seed=0 eval.every=null threads=1 \
+    train.progress=false results_dir=$R/segmentation resume=true
+cp "$R/segmentation/runs/seg_pillar_cpu_synth_hdl64_10hz_painted_gt_s0__eval.every=null,train.progress=false/checkpoints/epoch_005.pt" \
+    data/seg_pillar_cpu_s0.pt
+for s in 0 1 2; do
+  python -m bench.train model=sesame_pillar_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt \
+      seed=$s train=cpu $LONG resume=true
+done
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
