@@ -23,15 +23,15 @@ train_bench:
   rounds: 6
   steps: 2
   variants:
-    before:
-      batch_targets: false
-    targets: {}
+    default: {}
+    batch_targets:
+      batch_targets: true
+    channels_last:
+      channels_last: true
     bf16:
       bf16_stages:
       - backbone
-    default:
-      channels_last: true
-    fast:
+    bf16_channels_last:
       bf16_stages:
       - backbone
       channels_last: true
@@ -181,6 +181,7 @@ dataset:
     num_frames: 800
     sensor: hdl64_10hz
     seed: 0
+    beam_order: top_first
   velodyne_dir: velodyne_painted_pred
   num_features: 8
   fov_only: true
