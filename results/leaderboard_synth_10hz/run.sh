@@ -196,8 +196,3 @@ for s in 0 1 2; do
       seed=$s train=cpu $LONG resume=true
 done
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
-# 2026-12-24 23:08 UTC (at adc5703): SeSame-voxel on the same predicted painting, seed 0 only
-# (what the session had left), on the second core beside PV-RCNN++'s seed 2.
-python -m bench.train model=sesame_voxel_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt \
-    seed=0 train=cpu $LONG resume=true
-python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
