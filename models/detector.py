@@ -16,7 +16,37 @@ from torch import Tensor, nn
 from models.types import BEVGrid, FramePredictions
 
 
-class Detector(nn.Module):
+class TrainSpeedStages:
+    """Training-speed options of a detector's stages (set by ``bench.loop.train_speed.apply``):
+    in training mode the stages named in ``train_bf16_stages`` run under CPU bf16 autocast and
+    the BEV map is channels-last. Class defaults keep them off, so eval, inference and state
+    dicts are unchanged. ``train_bf16_capable``: the stages a detector routes through
+    :meth:`_run` (``apply`` refuses others by name rather than ignore them)."""
+
+    train_bf16_stages: tuple[str, ...] = ()
+    train_channels_last: bool = False
+    train_bf16_capable: tuple[str, ...] = ("encoder", "backbone", "head")
+    training: bool
+
+    def _stage(self, stage: str) -> contextlib.AbstractContextManager:
+        on = self.training and stage in self.train_bf16_stages
+        return torch.autocast("cpu", dtype=torch.bfloat16) if on else contextlib.nullcontext()
+
+    def _run(self, stage: str, module: Callable[[Any], Any], x: Any) -> Any:
+        """``module(x)``, under bf16 autocast when ``stage`` is set so; its output back in float32."""
+        if not (self.training and stage in self.train_bf16_stages):
+            return module(x)
+        with self._stage(stage):
+            return _float_output(module(x))
+
+    def _bev_layout(self, bev: Tensor) -> Tensor:
+        """The BEV map in channels-last memory format when training with that option."""
+        if self.training and self.train_channels_last:
+            return bev.contiguous(memory_format=torch.channels_last)
+        return bev
+
+
+class Detector(TrainSpeedStages, nn.Module):
     """voxelize -> encode -> BEV backbone -> dense head -> post-process.
 
     Args:
@@ -56,31 +86,12 @@ class Detector(nn.Module):
             raise ValueError(f"head grid {head_grid} does not match the backbone's output grid {grid}")
         self.postprocess = postprocess
 
-    # Training-speed options (bench.loop.train_speed.apply): in training mode the stages named in
-    # ``train_bf16_stages`` run under CPU bf16 autocast and the BEV map is channels-last. Class
-    # defaults keep them off, so eval, inference and state dicts are unchanged.
-    train_bf16_stages: tuple[str, ...] = ()
-    train_channels_last: bool = False
-
-    def _stage(self, stage: str) -> contextlib.AbstractContextManager:
-        on = self.training and stage in self.train_bf16_stages
-        return torch.autocast("cpu", dtype=torch.bfloat16) if on else contextlib.nullcontext()
-
-    def _run(self, stage: str, module: nn.Module, x: Any) -> Any:
-        """``module(x)``, under bf16 autocast when ``stage`` is set so; its output back in float32."""
-        if not (self.training and stage in self.train_bf16_stages):
-            return module(x)
-        with self._stage(stage):
-            return _float_output(module(x))
-
     def bev_features(self, points: Sequence[Tensor]) -> Tensor:
         """Backbone output (B, C_bb, H, W) for a batch of clouds (N_i, 4) (what the head reads)."""
         if not (self.train_bf16_stages or self.train_channels_last):
             return self.backbone(self.encoder(self.voxelizer(points)))
         bev = self._run("encoder", self.encoder, self.voxelizer(points))
-        if self.training and self.train_channels_last:
-            bev = bev.contiguous(memory_format=torch.channels_last)
-        return self._run("backbone", self.backbone, bev)
+        return self._run("backbone", self.backbone, self._bev_layout(bev))
 
     def forward(self, points: Sequence[Tensor]) -> Any:
         """Raw head output for a batch of clouds, each (N_i, 4) in the LiDAR frame."""

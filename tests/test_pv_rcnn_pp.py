@@ -334,6 +334,41 @@ def test_training_step_and_prediction_shapes():
     assert len(empty) == 1 and empty[0].detections.boxes.shape[1] == 7
 
 
+def test_train_speed_options_run_the_rpn_in_bf16_and_refuse_the_sparse_encoder():
+    """train.speed reaches PV-RCNN++'s RPN and center head (bf16 autocast, channels-last BEV map)
+    in training only; the losses stay float32 and close to the float32 step's; asking for the
+    sparse encoder in bf16 is an error naming the stages it can run."""
+    import copy
+    import math
+
+    from bench.loop import train_speed as T
+
+    torch.manual_seed(0)
+    plain = build_detector(compose_model("pv_rcnn_pp_cpu", TINY + ["model.detector.roi_head.dropout=0.0"])).train()
+    fast = copy.deepcopy(plain)
+    frames = [_frame(s) for s in (0, 1)]
+    args = ([f[0] for f in frames], [f[1] for f in frames], [f[2] for f in frames])
+    assert T.apply(fast, T.SpeedOptions(("backbone", "head"), channels_last=True), "cpu").bf16_stages == ("backbone", "head")
+    seen = {}
+    fast.backbone.register_forward_hook(lambda m, i, o: seen.update(
+        dtype=o.dtype, cl=i[0].is_contiguous(memory_format=torch.channels_last)))
+    torch.manual_seed(1)
+    lf = fast.loss(*args)
+    torch.manual_seed(1)
+    lp = plain.loss(*args)
+    assert seen == {"dtype": torch.bfloat16, "cl": True}
+    assert lf["loss"].dtype == torch.float32 and math.isfinite(float(lf["loss"].detach()))
+    assert abs(float(lf["loss_rpn"].detach()) - float(lp["loss_rpn"].detach())) < 0.05 * float(lp["loss_rpn"].detach())
+    lf["loss"].backward()
+    assert all(p.grad is None or p.grad.dtype == torch.float32 for p in fast.parameters())
+    seen.clear()
+    fast.eval()
+    fast.predict([frames[0][0]])
+    assert seen["dtype"] == torch.float32                          # eval is untouched
+    with pytest.raises(ValueError, match=r"PVRCNNPlusPlus cannot run \['encoder'\] in bf16; its bf16 stages are \['backbone', 'head'\]"):
+        T.apply(copy.deepcopy(plain), T.SpeedOptions(("encoder", "backbone")), "cpu")
+
+
 def test_overfits_two_tiny_frames():
     torch.manual_seed(0)
     det = build_detector(compose_model("pv_rcnn_pp_cpu", TINY + ["model.detector.roi_head.dropout=0.0"]))

@@ -116,6 +116,11 @@ def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
         options = SpeedOptions(batch_targets=options.batch_targets)
     elif not bf16_applies(model, device):
         options = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
+    capable = tuple(getattr(model, "train_bf16_capable", STAGES))
+    outside = [st for st in options.bf16_stages if st not in capable]
+    if outside:
+        raise ValueError(f"train.speed.bf16_stages={list(options.bf16_stages)}: {type(model).__name__} "
+                         f"cannot run {outside} in bf16; its bf16 stages are {list(capable)}")
     model.train_bf16_stages = tuple(options.bf16_stages)
     model.train_channels_last = bool(options.channels_last)
     if options.channels_last:

@@ -214,7 +214,8 @@ class CenterHead(DenseHead):
         if self.peak_kernel > 1:
             hmax = F.max_pool2d(heat, self.peak_kernel, stride=1, padding=self.peak_kernel // 2)
             heat = heat * (hmax == heat)
-        scores, idx = heat.view(B, -1).topk(min(top_k, C * H * W), dim=1)
+        # reshape, not view: in training the map may be channels-last (train.speed.channels_last).
+        scores, idx = heat.reshape(B, -1).topk(min(top_k, C * H * W), dim=1)
         label, cell = idx // (H * W), idx % (H * W)
         row, col = cell // W, cell % W
         codes = output.codes().flatten(2)                                           # (B, 8, H*W)

@@ -23,7 +23,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import torch
 from torch import Tensor, nn
 
-from models.detector import _build_backbone
+from models.detector import TrainSpeedStages, _build_backbone
 from models.pv_rcnn_pp.keypoints import Keypoints, SparseStage
 from models.two_stage.proposals import RoIs
 from models.types import BEVGrid, Detections, FramePredictions
@@ -55,7 +55,7 @@ def crop_xy(points: Tensor, point_cloud_range: Sequence[float]) -> Tensor:
     return points[keep]
 
 
-class PVRCNNPlusPlus(nn.Module):
+class PVRCNNPlusPlus(TrainSpeedStages, nn.Module):
     """PV-RCNN++ (see the module doc). Factories are Hydra ``_partial_`` nodes, built with the
     widths derived from the stage before.
 
@@ -101,12 +101,17 @@ class PVRCNNPlusPlus(nn.Module):
                                  class_names=self.class_names)
         self.postprocess = postprocess
 
+    # The training-speed options reach the first stage's 2D part (RPN and center head, the
+    # largest part of a step); the sparse encoder and the point stages stay float32.
+    train_bf16_capable = ("backbone", "head")
+
     # -- stages -------------------------------------------------------------------------------
     def first_stage(self, points: Sequence[Tensor]) -> FirstStage:
         """Voxelize, sparse encoder (keeping its stages), RPN, center head."""
         bev, stages = self.encoder.forward_multi_scale(self.voxelizer(points))
         sparse = {k: SparseStage(v.indices.long(), v.features) for k, v in stages.items()}
-        return FirstStage(bev, sparse, self.head(self.backbone(bev)))
+        rpn = self._run("backbone", self.backbone, self._bev_layout(bev))
+        return FirstStage(bev, sparse, self._run("head", self.head, rpn))
 
     def propose(self, first: FirstStage, num_rois: int | None = None) -> RoIs:
         """The center head's candidates -> RoIs (NMS, top-N of the current mode, or ``num_rois``)."""
