@@ -196,3 +196,18 @@ for s in 0 1 2; do
       seed=$s train=cpu $LONG resume=true
 done
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-25 00:11 UTC (at 7e54b2b, the same machine, its checkpoints kept): PV-RCNN++ seed 2
+# continued from its interrupt checkpoint (epoch 18), finished 00:34 (96.17); on the second core
+# beside it, SeSame-voxel on PREDICTED semantics (the segmenter above), seeds 0 and 1 in turn, and
+# seed 2 on the first core once PV-RCNN++ had finished (00:42, at 63b08d6).
+python -m bench.train model=pv_rcnn_pp_cpu seed=2 train=cpu $LONG resume=true &
+pv=$!
+for s in 0 1; do
+  python -m bench.train model=sesame_voxel_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt \
+      seed=$s train=cpu $LONG resume=true
+done &
+wait $pv
+python -m bench.train model=sesame_voxel_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt \
+    seed=2 train=cpu $LONG resume=true
+wait
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
