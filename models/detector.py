@@ -15,6 +15,9 @@ from torch import Tensor, nn
 
 from models.types import BEVGrid, FramePredictions
 
+BF16_STAGES = ("encoder", "backbone", "head")
+"""The stages a detector can run in bf16, training (``train.speed.bf16_stages``) or inference."""
+
 
 class TrainSpeedStages:
     """Training-speed options of a detector's stages (set by ``bench.loop.train_speed.apply``):
@@ -25,7 +28,7 @@ class TrainSpeedStages:
 
     train_bf16_stages: tuple[str, ...] = ()
     train_channels_last: bool = False
-    train_bf16_capable: tuple[str, ...] = ("encoder", "backbone", "head")
+    train_bf16_capable: tuple[str, ...] = BF16_STAGES
     training: bool
 
     def _stage(self, stage: str) -> contextlib.AbstractContextManager:
@@ -85,6 +88,11 @@ class Detector(TrainSpeedStages, nn.Module):
         if tuple(head_grid) != tuple(grid):
             raise ValueError(f"head grid {head_grid} does not match the backbone's output grid {grid}")
         self.postprocess = postprocess
+
+    @property
+    def train_bf16_capable(self) -> tuple[str, ...]:  # type: ignore[override]
+        """Every stage, but the encoder only where it can run in bf16 (not spconv's)."""
+        return BF16_STAGES if getattr(self.encoder, "bf16", True) else BF16_STAGES[1:]
 
     def bev_features(self, points: Sequence[Tensor]) -> Tensor:
         """Backbone output (B, C_bb, H, W) for a batch of clouds (N_i, 4) (what the head reads)."""

@@ -365,7 +365,7 @@ def test_train_speed_options_run_the_rpn_in_bf16_and_refuse_the_sparse_encoder()
     fast.eval()
     fast.predict([frames[0][0]])
     assert seen["dtype"] == torch.float32                          # eval is untouched
-    with pytest.raises(ValueError, match=r"PVRCNNPlusPlus cannot run \['encoder'\] in bf16; its bf16 stages are \['backbone', 'head'\]"):
+    with pytest.raises(ValueError, match=r"PVRCNNPlusPlus \(encoder SparseVoxelEncoder\) cannot run \['encoder'\] in bf16; its bf16 stages are \['backbone', 'head'\]"):
         T.apply(copy.deepcopy(plain), T.SpeedOptions(("encoder", "backbone")), "cpu")
 
 

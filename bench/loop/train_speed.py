@@ -46,8 +46,8 @@ from bench.loop import engine, metrics, seeding
 from bench.loop.engine import build_optimizer
 from bench.loop.timing import cpu_flags, has_bf16_units
 from models.build import build_detector
+from models.detector import BF16_STAGES
 
-STAGES = ("encoder", "backbone", "head")
 AUTO_BF16_STAGES = ("backbone",)   # what bf16_stages=auto may turn on (the measured-safe stage)
 AUTO_MIN_SPEEDUP = 1.10            # bf16 is taken only when its step is at least this much faster
 
@@ -74,11 +74,11 @@ class SpeedOptions:
             return cls(channels_last=bool(d.get("channels_last", False)),
                        batch_targets=bool(d.get("batch_targets", False)), auto_bf16=True)
         if isinstance(d.get("bf16_stages"), str):
-            raise ValueError(f"{where}.bf16_stages={d['bf16_stages']!r}: a list of stages from {list(STAGES)} or 'auto'")
+            raise ValueError(f"{where}.bf16_stages={d['bf16_stages']!r}: a list of stages from {list(BF16_STAGES)} or 'auto'")
         stages = tuple(d.get("bf16_stages") or ())
-        bad = sorted(set(stages) - set(STAGES))
+        bad = sorted(set(stages) - set(BF16_STAGES))
         if bad:
-            raise ValueError(f"{where}.bf16_stages={list(stages)}: unknown stage(s) {bad}; choose from {list(STAGES)}")
+            raise ValueError(f"{where}.bf16_stages={list(stages)}: unknown stage(s) {bad}; choose from {list(BF16_STAGES)}")
         return cls(bf16_stages=stages, channels_last=bool(d.get("channels_last", False)),
                    batch_targets=bool(d.get("batch_targets", False)))
 
@@ -116,10 +116,12 @@ def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
         options = SpeedOptions(batch_targets=options.batch_targets)
     elif not bf16_applies(model, device):
         options = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
-    capable = tuple(getattr(model, "train_bf16_capable", STAGES))
+    capable = tuple(getattr(model, "train_bf16_capable", BF16_STAGES))
     outside = [st for st in options.bf16_stages if st not in capable]
     if outside:
-        raise ValueError(f"train.speed.bf16_stages={list(options.bf16_stages)}: {type(model).__name__} "
+        encoder = getattr(model, "encoder", None)
+        who = type(model).__name__ + (f" (encoder {type(encoder).__name__})" if encoder is not None else "")
+        raise ValueError(f"train.speed.bf16_stages={list(options.bf16_stages)}: {who} "
                          f"cannot run {outside} in bf16; its bf16 stages are {list(capable)}")
     model.train_bf16_stages = tuple(options.bf16_stages)
     model.train_channels_last = bool(options.channels_last)

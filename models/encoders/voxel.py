@@ -68,6 +68,10 @@ class SparseVoxelEncoder(nn.Module):
     Exposes ``out_channels`` (= out_channels_3d * output depth) and ``grid`` (stride 8).
     """
 
+    bf16 = False
+    """spconv's CPU kernels take no bfloat16 features: this stage cannot run under bf16 autocast
+    (a detector asked to refuses by name; spconv itself would fail with a bare ``KeyError``)."""
+
     def __init__(self, point_cloud_range: Sequence[float], voxel_size: Sequence[float],
                  channels: Sequence[int] = (16, 32, 64, 64), out_channels_3d: int = 128,
                  out_kernel_z: int = 3, last_pad: int = 0, num_point_features: int = 4) -> None:
