@@ -31,6 +31,15 @@ class TrainSpeedStages:
     train_bf16_capable: tuple[str, ...] = BF16_STAGES
     training: bool
 
+    def check_bf16_stages(self, stages: Sequence[str], key: str) -> None:
+        """Raise ``ValueError`` naming ``key`` when ``stages`` holds one this detector cannot run in bf16."""
+        outside = [st for st in stages if st not in self.train_bf16_capable]
+        if outside:
+            encoder = getattr(self, "encoder", None)
+            who = type(self).__name__ + (f" (encoder {type(encoder).__name__})" if encoder is not None else "")
+            raise ValueError(f"{key}={list(stages)}: {who} cannot run {outside} in bf16; its bf16 stages are "
+                             f"{list(self.train_bf16_capable)}")
+
     def _stage(self, stage: str) -> contextlib.AbstractContextManager:
         on = self.training and stage in self.train_bf16_stages
         return torch.autocast("cpu", dtype=torch.bfloat16) if on else contextlib.nullcontext()

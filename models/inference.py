@@ -92,10 +92,8 @@ class InferenceDetector(nn.Module):
         if not isinstance(detector, Detector):
             raise TypeError(f"InferenceDetector prepares a models.detector.Detector (voxelize -> encode -> backbone "
                             f"-> head); {type(detector).__name__} is not one")
-        outside = [st for st in bf16_stages if st not in detector.train_bf16_capable]
-        if precision == "bf16" and outside:
-            raise ValueError(f"bf16_stages={list(bf16_stages)}: {type(detector.encoder).__name__} cannot run "
-                             f"{outside} in bf16; this detector's bf16 stages are {list(detector.train_bf16_capable)}")
+        if precision == "bf16":
+            detector.check_bf16_stages(bf16_stages, "bf16_stages")
         self.bf16_stages = tuple(bf16_stages)
         det = copy.deepcopy(detector).eval()
         self.folded = fold_batchnorm(det) if fold_bn else 0

@@ -31,7 +31,7 @@ def test_bf16_refuses_the_sparse_encoder_by_name_and_runs_the_rest():
     with pytest.raises(ValueError, match=r"Detector \(encoder SparseVoxelEncoder\) cannot run \['encoder'\] in bf16; "
                                          r"its bf16 stages are \['backbone', 'head'\]"):
         T.apply(det, T.SpeedOptions(("encoder", "backbone")), "cpu")
-    with pytest.raises(ValueError, match=r"SparseVoxelEncoder cannot run \['encoder'\] in bf16"):
+    with pytest.raises(ValueError, match=r"bf16_stages=\['encoder', 'backbone'\]: Detector \(encoder SparseVoxelEncoder\) cannot run"):
         InferenceDetector(det, "bf16", bf16_stages=("encoder", "backbone"))
     InferenceDetector(det, "fp32", bf16_stages=("encoder", "backbone"))       # fp32: the stages are moot
     assert T.apply(det, T.SpeedOptions(("backbone", "head")), "cpu").bf16_stages == ("backbone", "head")

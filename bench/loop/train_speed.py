@@ -116,13 +116,8 @@ def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
         options = SpeedOptions(batch_targets=options.batch_targets)
     elif not bf16_applies(model, device):
         options = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
-    capable = tuple(getattr(model, "train_bf16_capable", BF16_STAGES))
-    outside = [st for st in options.bf16_stages if st not in capable]
-    if outside:
-        encoder = getattr(model, "encoder", None)
-        who = type(model).__name__ + (f" (encoder {type(encoder).__name__})" if encoder is not None else "")
-        raise ValueError(f"train.speed.bf16_stages={list(options.bf16_stages)}: {who} "
-                         f"cannot run {outside} in bf16; its bf16 stages are {list(capable)}")
+    if options.bf16_stages:   # (a model here has the detector's stages: see the branches above)
+        model.check_bf16_stages(options.bf16_stages, "train.speed.bf16_stages")
     model.train_bf16_stages = tuple(options.bf16_stages)
     model.train_channels_last = bool(options.channels_last)
     if options.channels_last:
