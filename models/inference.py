@@ -78,6 +78,28 @@ def fold_batchnorm(module: nn.Module) -> int:
     return folded
 
 
+def _prepared_copy(module: nn.Module, fold_bn: bool, channels_last: bool) -> tuple[nn.Module, int]:
+    """An eval-mode copy of ``module`` with its BatchNorms folded, in-place ReLUs and channels-last
+    2D convolution weights (the layout oneDNN's convolutions run fastest; a convolution given
+    channels-last weights returns channels-last maps). Returns it and the number of BNs folded."""
+    out = copy.deepcopy(module).eval()
+    folded = fold_batchnorm(out) if fold_bn else 0
+    for m in out.modules():
+        if isinstance(m, nn.ReLU):
+            m.inplace = True                                                    # no grad here: save a copy
+        if channels_last and isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+            m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
+    return out, folded
+
+
+def prepare_segmenter(segmenter: nn.Module, fold_bn: bool = True, channels_last: bool = True) -> nn.Module:
+    """A segmentation network (:class:`models.segmentation.pillar_seg.PillarSegmenter`) prepared
+    as :class:`InferenceDetector` prepares a detector, float32 (copied; the original is untouched),
+    so that SeSame's painting is timed on the same fast path as the detector behind it. Its
+    classes equal the original's but where folding's float rounding flips a near tie."""
+    return _prepared_copy(segmenter, fold_bn, channels_last)[0]
+
+
 class InferenceDetector(nn.Module):
     """A detector prepared for fast inference (see module doc). Call -> raw head output."""
 
@@ -95,17 +117,8 @@ class InferenceDetector(nn.Module):
         if precision == "bf16":
             detector.check_bf16_stages(bf16_stages, "bf16_stages")
         self.bf16_stages = tuple(bf16_stages)
-        det = copy.deepcopy(detector).eval()
-        self.folded = fold_batchnorm(det) if fold_bn else 0
-        for m in det.modules():
-            if isinstance(m, nn.ReLU):
-                m.inplace = True                                                # no grad here: save a copy
         self.channels_last = channels_last
-        if channels_last:
-            for m in det.modules():
-                if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
-                    m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
-        self.detector = det
+        self.detector, self.folded = _prepared_copy(detector, fold_bn, channels_last)
         self.precision = precision
 
     @property

@@ -84,6 +84,31 @@ def test_shapes_out_of_range_points_and_construction_errors():
         net.loss([a], [torch.zeros(3, dtype=torch.long)])
 
 
+def test_prepare_segmenter_folds_batchnorm_and_keeps_the_classes():
+    """The profile's fast path for SeSame's painting: BN folded into the layer before it, the
+    BEV maps channels-last; the same logits (to float rounding) and classes; the original intact."""
+    from models.inference import prepare_segmenter
+
+    torch.manual_seed(0)
+    net = build_detector(compose_model("seg_pillar_cpu", SMALL)).eval()
+    for m in net.modules():                  # running statistics away from (0, 1), so folding acts
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    fast = prepare_segmenter(net)
+    a = torch.rand(3000, 4) * torch.tensor([25.0, 25.0, 4.0, 1.0]) + torch.tensor([0.0, -12.5, -3.0, 0.0])
+    with torch.no_grad():
+        bev = fast.bev_features([a])
+        want, _ = net.classify([a], net.bev_features([a]), only_inside=True)
+        got, _ = fast.classify([a], bev, only_inside=True)
+    assert bev.is_contiguous(memory_format=torch.channels_last) and not bev.is_contiguous()
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+    agree = float((fast.predict([a])[0] == net.predict([a])[0]).float().mean())
+    assert agree > 0.999 and len(set(net.predict([a])[0].tolist())) > 1
+    bns = lambda m: sum(isinstance(x, torch.nn.modules.batchnorm._BatchNorm) for x in m.modules())  # noqa: E731
+    assert bns(fast) == 0 and bns(net) > 0                                   # the original keeps its BNs
+
+
 def test_iou_block_from_a_confusion_matrix():
     m = confusion_matrix(torch.tensor([0, 0, 1, 1, 2]), torch.tensor([0, 1, 1, 1, 0]), 4)
     assert m.tolist()[:2] == [[1, 0, 1, 0], [1, 2, 0, 0]]

@@ -16,7 +16,8 @@ SeSame with predicted painting (a painted model and ``dataset=synth_painted_pred
 ``paint.segmenter`` / ``paint.checkpoint`` name the segmentation network): plain clouds go
 through the segmentation network first (:class:`models.segmentation.painted.PaintedDetector`,
 stage ``segment``), so latency, FPS, parameters and memory are those of the whole pipeline
-(torch runtime only; the record's ``segmenter`` names the network and its weights).
+(torch runtime only; the record's ``segmenter`` names the network and its weights; with
+``fast_path`` the network is prepared as the detector is, :func:`models.inference.prepare_segmenter`).
 The default, ``runtime=auto``, is the fastest fp32 deploy path measured on the development CPU
 (``results/runtimes/NOTES.md``): OpenVINO for pillar detectors on the CPU when it is installed,
 else torch's fast path (and the plain torch model with ``fast_path=false``).
@@ -45,7 +46,7 @@ from bench.synth.semantic import detection_classes, semantic_labels
 from bench.synth.sensors import get_sensor
 from models.build import build_detector, compose_model
 from models.detector import Detector
-from models.inference import DEFAULT_BF16_STAGES, InferenceDetector
+from models.inference import DEFAULT_BF16_STAGES, InferenceDetector, prepare_segmenter
 from models.segmentation.painted import PaintedDetector
 
 log = logging.getLogger("bench.profile")
@@ -120,6 +121,8 @@ def profile(cfg: DictConfig, out_dir: Path) -> dict[str, Any]:
                                    bf16_stages=tuple(cfg.get("bf16_stages", DEFAULT_BF16_STAGES)))
     if segmenter is not None:
         segmenter = segmenter.to(device).eval()
+        if cfg.fast_path:
+            segmenter = prepare_segmenter(segmenter)
         runner = PaintedDetector(segmenter, runner)
         params += count_parameters(segmenter)
     with PeakMemory(device) as mem:
