@@ -211,3 +211,8 @@ python -m bench.train model=sesame_voxel_cpu dataset=synth_painted_pred dataset.
     seed=2 train=cpu $LONG resume=true
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
+# 2026-12-25 01:50 UTC (at be3cdef, whose bench.profile prepares the segmentation network as the
+# detector, BN folded and channels-last): both SeSame models on predicted painting, one thread,
+# beside SeSame-voxel's seed 1 training.
+python -m bench.profile model=sesame_pillar_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt threads=1 results_dir=$R
+python -m bench.profile model=sesame_voxel_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt threads=1 results_dir=$R

@@ -1,0 +1,5 @@
+- model=sesame_voxel_cpu
+- dataset=synth_painted_pred
+- dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt
+- threads=1
+- results_dir=results/leaderboard_synth_10hz

@@ -1,0 +1,12 @@
+- model=sesame_voxel_cpu
+- dataset=synth_painted_pred
+- dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt
+- seed=1
+- train=cpu
+- eval.every=2
+- train.until_plateau=true
+- train.max_epochs=20
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz
+- resume=true
