@@ -7,7 +7,6 @@ reader can see what flows where and the profiler can time each stage on its own.
 """
 from __future__ import annotations
 
-import contextlib
 from typing import Any, Callable, Sequence
 
 import torch
@@ -40,15 +39,11 @@ class TrainSpeedStages:
             raise ValueError(f"{key}={list(stages)}: {who} cannot run {outside} in bf16; its bf16 stages are "
                              f"{list(self.train_bf16_capable)}")
 
-    def _stage(self, stage: str) -> contextlib.AbstractContextManager:
-        on = self.training and stage in self.train_bf16_stages
-        return torch.autocast("cpu", dtype=torch.bfloat16) if on else contextlib.nullcontext()
-
     def _run(self, stage: str, module: Callable[[Any], Any], x: Any) -> Any:
         """``module(x)``, under bf16 autocast when ``stage`` is set so; its output back in float32."""
         if not (self.training and stage in self.train_bf16_stages):
             return module(x)
-        with self._stage(stage):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
             return _float_output(module(x))
 
     def _bev_layout(self, bev: Tensor) -> Tensor:
