@@ -162,6 +162,22 @@ def test_profile_train_mode_runs_end_to_end(tmp_path):
     assert (tmp_path / "out" / "train_speed.json").exists()
     assert {"default", "batch_targets"} <= set(rec["variants"]) and rec["model"] == "pointpillars_cpu"
     assert all(v["samples_per_s"] > 0 for v in rec["variants"].values())
+    assert rec["device"] == "cpu" and "logical cores" in rec["device_name"]   # the record names its machine
+
+
+def test_profile_train_mode_refuses_a_device_it_cannot_use(tmp_path):
+    """``device=cuda`` on a machine without CUDA is an error naming the device; until 2026-12-25
+    mode=train ignored ``device`` and timed the CPU under a GPU run's name."""
+    import torch
+
+    from bench.api import profile
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the refusal is for machines without it")
+    with pytest.raises(ValueError, match="device=cuda but torch sees no CUDA device"):
+        profile(["mode=train", "model=pointpillars_cpu", "dataset=synth_tiny", "device=cuda",
+                 f"data_dir={tmp_path / 'data'}", "train_bench.batches=1", "train_bench.rounds=1",
+                 "train_bench.variants={default: {}}"], out_dir=tmp_path / "out")
 
 
 def test_bf16_auto_is_parsed_and_must_be_resolved_before_use(tiny_detector):

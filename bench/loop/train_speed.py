@@ -44,7 +44,7 @@ from bench.data.default import ensure_dataset
 from bench.io_atomic import atomic_write_json
 from bench.loop import engine, metrics, seeding
 from bench.loop.engine import build_optimizer
-from bench.loop.timing import cpu_flags, has_bf16_units
+from bench.loop.timing import cpu_flags, device_name, has_bf16_units
 from models.build import build_detector
 from models.detector import BF16_STAGES
 
@@ -200,17 +200,28 @@ class VariantTimes:
     per_round: list[float] = field(default_factory=list)   # median total step time of each round
 
 
+def _synchronizer(device: str) -> Callable[[], None]:
+    """What makes a clock reading mean the device's work is done: CUDA runs asynchronously."""
+    if device.startswith("cuda"):
+        return lambda: torch.cuda.synchronize(torch.device(device))
+    return lambda: None
+
+
 def _timed_step(model: nn.Module, optimizer: torch.optim.Optimizer, batch: Any, t: VariantTimes,
-                grad_clip: float | None) -> None:
+                grad_clip: float | None, sync: Callable[[], None] = lambda: None) -> None:
+    sync()
     t0 = time.perf_counter()
     loss = model.loss(batch.points, batch.boxes, batch.labels)["loss"]
+    sync()
     t1 = time.perf_counter()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
+    sync()
     t2 = time.perf_counter()
     if grad_clip:
         nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     optimizer.step()
+    sync()
     t3 = time.perf_counter()
     t.forward.append(t1 - t0)
     t.backward.append(t2 - t1)
@@ -245,23 +256,27 @@ def _summary(t: VariantTimes, batch_size: int) -> dict[str, Any]:
 
 def benchmark(model: nn.Module, batches: Sequence[Any], variants: Mapping[str, SpeedOptions], *, rounds: int,
               steps: int, batch_size: int, lr: float = 0.003, grad_clip: float | None = 10.0,
-              warmup: int = 1) -> dict[str, Any]:
-    """Interleaved training-step timing of ``variants`` (the first is the baseline).
+              warmup: int = 1, device: str = "cpu") -> dict[str, Any]:
+    """Interleaved training-step timing of ``variants`` (the first is the baseline) on ``device``.
 
-    Each variant trains its own copy of ``model`` (same initial weights) with AdamW. A round runs
+    Each variant trains its own copy of ``model`` (same initial weights, moved to ``device`` with
+    the batches; on CUDA every phase is timed to a synchronisation) with AdamW. A round runs
     ``steps`` steps of every variant, cycling through ``batches``; the variants' order alternates
     from round to round. The ratio of a round is baseline median / variant median in that round;
     the reported ratio is the median over rounds (with min and max).
     """
     names = list(variants)
+    sync = _synchronizer(device)
+    if device != "cpu":
+        batches = [b.to(device) for b in batches]
     runs = {}
     for name in names:
-        m = copy.deepcopy(model).train()
-        apply(m, variants[name], "cpu")
+        m = copy.deepcopy(model).to(device).train()
+        apply(m, variants[name], device)
         opt, _ = build_optimizer(m, lr=lr, weight_decay=0.01, total_steps=10_000)
         runs[name] = (m, opt, VariantTimes())
-        for i in range(warmup):  # oneDNN picks kernels on first use: keep that out of the timings
-            _timed_step(m, opt, batches[i % len(batches)], VariantTimes(), grad_clip)
+        for i in range(warmup):  # oneDNN / cuDNN pick kernels on first use: keep that out of the timings
+            _timed_step(m, opt, batches[i % len(batches)], VariantTimes(), grad_clip, sync)
     k = 0
     for r in range(rounds):
         order = names if r % 2 == 0 else names[::-1]
@@ -269,7 +284,7 @@ def benchmark(model: nn.Module, batches: Sequence[Any], variants: Mapping[str, S
             m, opt, t = runs[name]
             n0 = len(t.total)
             for s in range(steps):
-                _timed_step(m, opt, batches[(k + s) % len(batches)], t, grad_clip)
+                _timed_step(m, opt, batches[(k + s) % len(batches)], t, grad_clip, sync)
             t.per_round.append(statistics.median(t.total[n0:]))
         k += steps
     base = names[0]
@@ -290,6 +305,7 @@ def profile_train(cfg: DictConfig, out_dir: Any) -> dict[str, Any]:
     Writes ``<out_dir>/train_speed.json`` (atomically) and returns the record."""
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
+    device = engine.resolve_device(str(cfg.device))
     b = cfg.train_bench
     variants = {str(k): SpeedOptions.from_config(v, where=f"train_bench.variants.{k}") for k, v in b.variants.items()}
     if not variants:
@@ -301,10 +317,11 @@ def profile_train(cfg: DictConfig, out_dir: Any) -> dict[str, Any]:
     data = time_data(ds, int(b.batch_size), int(b.batches), int(cfg.seed))
     model = build_detector(cfg.model)
     res = benchmark(model, data["batches"], variants, rounds=int(b.rounds), steps=int(b.steps),
-                    batch_size=int(b.batch_size))
+                    batch_size=int(b.batch_size), device=device)
     per_sample = statistics.median(data["seconds"]) / int(b.batch_size)
     record = {"schema_version": metrics.SCHEMA_VERSION, "mode": "train", "model": cfg.model.name,
-              "dataset": cfg.dataset.name, "threads": torch.get_num_threads(), "git": metrics.git_info(),
+              "dataset": cfg.dataset.name, "device": device, "device_name": device_name(device),
+              "threads": torch.get_num_threads(), "git": metrics.git_info(),
               "created_at": metrics.utc_now(),
               "data": {"seconds_per_batch": data["seconds"], "seconds_per_sample_median": per_sample,
                        "samples_per_s_one_worker": 1.0 / per_sample,
@@ -317,7 +334,7 @@ def profile_train(cfg: DictConfig, out_dir: Any) -> dict[str, Any]:
 
 def format_record(rec: Mapping[str, Any]) -> str:
     """One line per variant: samples/s, step split and speed-up over the baseline."""
-    lines = [f"{rec['model']} on {rec['dataset']} (batch {rec['batch_size']}, {rec['threads']} threads, "
+    lines = [f"{rec['model']} on {rec['dataset']}, {rec.get('device_name', 'cpu')} (batch {rec['batch_size']}, {rec['threads']} threads, "
              f"{rec['rounds']} rounds x {rec['steps_per_round']} steps interleaved): data loading "
              f"{rec['data']['seconds_per_sample_median'] * 1e3:.1f} ms/sample in one process"]
     for name, v in rec["variants"].items():
