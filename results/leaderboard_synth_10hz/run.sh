@@ -216,10 +216,12 @@ python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60]"
 # beside SeSame-voxel's seed 1 training.
 python -m bench.profile model=sesame_pillar_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt threads=1 results_dir=$R
 python -m bench.profile model=sesame_voxel_cpu dataset=synth_painted_pred dataset.paint.checkpoint=data/seg_pillar_cpu_s0.pt threads=1 results_dir=$R
-# 2026-12-25 03:05 UTC (at 3e55221, the family-26 EPYC): how far the 20-epoch rows still were, with
-# a 40-epoch cap (the annealed half after epoch 28). First core: Pillar-Bin seeds 1 and 2 in turn
-# (seed 0's 40-epoch run is above). Second core: PointPillars seed 0.
+# 2026-12-25 03:05-04:22 UTC (at 3e55221, the family-26 EPYC): how far the 20-epoch rows still were,
+# with a 40-epoch cap (the annealed half after epoch 28), side by side: Pillar-Bin seed 1 (seed 0's
+# 40-epoch run is above) and PointPillars seed 0. (Pillar-Bin seed 2 was queued after seed 1 and
+# dropped for the road-plane runs of ../road_plane/.)
 L40="eval.every=2 train.until_plateau=true train.max_epochs=40 threads=1 train.progress=false results_dir=$R"
-for s in 1 2; do python -m bench.train model=pillarbin_cpu seed=$s train=cpu $L40 resume=true; done &
+python -m bench.train model=pillarbin_cpu seed=1 train=cpu $L40 resume=true &
 python -m bench.train model=pointpillars_cpu seed=0 train=cpu $L40 resume=true &
 wait
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60,120]"
