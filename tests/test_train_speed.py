@@ -163,6 +163,8 @@ def test_profile_train_mode_runs_end_to_end(tmp_path):
     assert {"default", "batch_targets"} <= set(rec["variants"]) and rec["model"] == "pointpillars_cpu"
     assert all(v["samples_per_s"] > 0 for v in rec["variants"].values())
     assert rec["device"] == "cpu" and "logical cores" in rec["device_name"]   # the record names its machine
+    mem = rec["memory"]["train_all_variants"]
+    assert mem["cpu_rss_peak_mb"] >= mem["cpu_rss_start_mb"] > 0 and mem["cuda_allocated_peak_mb"] is None
 
 
 def test_profile_train_mode_refuses_a_device_it_cannot_use(tmp_path):

@@ -44,6 +44,7 @@ from bench.data.default import ensure_dataset
 from bench.io_atomic import atomic_write_json
 from bench.loop import engine, metrics, seeding
 from bench.loop.engine import build_optimizer
+from bench.loop.memory import PeakMemory
 from bench.loop.timing import cpu_flags, device_name, has_bf16_units
 from models.build import build_detector
 from models.detector import BF16_STAGES
@@ -316,8 +317,9 @@ def profile_train(cfg: DictConfig, out_dir: Any) -> dict[str, Any]:
                               seed=int(cfg.seed))
     data = time_data(ds, int(b.batch_size), int(b.batches), int(cfg.seed))
     model = build_detector(cfg.model)
-    res = benchmark(model, data["batches"], variants, rounds=int(b.rounds), steps=int(b.steps),
-                    batch_size=int(b.batch_size), device=device)
+    with PeakMemory(device) as mem:   # every variant's copy is held at once: the peak of them all
+        res = benchmark(model, data["batches"], variants, rounds=int(b.rounds), steps=int(b.steps),
+                        batch_size=int(b.batch_size), device=device)
     per_sample = statistics.median(data["seconds"]) / int(b.batch_size)
     record = {"schema_version": metrics.SCHEMA_VERSION, "mode": "train", "model": cfg.model.name,
               "dataset": cfg.dataset.name, "device": device, "device_name": device_name(device),
@@ -327,7 +329,8 @@ def profile_train(cfg: DictConfig, out_dir: Any) -> dict[str, Any]:
                        "samples_per_s_one_worker": 1.0 / per_sample,
                        "points_per_frame_mean": sum(int(p.shape[0]) for bt in data["batches"] for p in bt.points)
                        / sum(len(bt) for bt in data["batches"])},
-              **res, "config": OmegaConf.to_container(cfg, resolve=True)}
+              **res, "memory": {"train_all_variants": mem.as_dict()},
+              "config": OmegaConf.to_container(cfg, resolve=True)}
     atomic_write_json(Path(out_dir) / "train_speed.json", record)
     return record
 
