@@ -15,7 +15,9 @@ from bench.io_atomic import atomic_write_json
 def _summary(rec: dict) -> str:
     if "variants" in rec:   # bench.profile mode=train
         steps = {k: v.get("step_s_median") for k, v in rec["variants"].items()}
-        return f"{rec.get('model')} train step (s, median) {steps} on {rec.get('device_name', rec.get('device'))}"
+        mem = rec.get("memory", {}).get("train_all_variants", {})
+        return (f"{rec.get('model')} train step (s, median) {steps} on {rec.get('device_name', rec.get('device'))}, "
+                f"cuda peak {mem.get('cuda_allocated_peak_mb')} MB")
     speed = rec.get("speed", {})
     lat = speed.get("latency_ms", {}).get("median")
     mem = rec.get("memory", {}).get("inference", {})
