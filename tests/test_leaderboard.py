@@ -154,3 +154,17 @@ def test_a_running_record_no_process_holds_is_listed_as_abandoned(tmp_path: Path
     assert status == {"dead": "abandoned", "live": "running"}
     assert "no process holds" in lb.not_completed_table(others).set_index("run").loc["dead", "error"]
     assert json.loads((runs / "dead" / "metrics.json").read_text())["status"] == "running"
+
+
+def test_plot_labels_drop_what_every_row_shares_and_keep_rows_apart():
+    """The plots' legend labels: overrides common to every row and display-only ones go, the
+    model and what tells rows apart stay; two rows that would read alike keep their full labels."""
+    groups = [lb.Group("a", "pointpillars_cpu@synth eval.every=2 train.progress=false train=cpu"),
+              lb.Group("b", "pillarbin_cpu@synth eval.every=2 train.progress=False train=cpu train.max_epochs=40"),
+              lb.Group("c", "pillarbin_cpu@synth eval.every=2 train.progress=false train=cpu train.max_epochs=40")]
+    names = lb.plot_labels(groups)
+    assert names["a"] == "pointpillars_cpu@synth"
+    # b and c differ only in train.progress: shortened, they would be one legend entry twice
+    assert names["b"] == groups[1].label and names["c"] == groups[2].label
+    assert lb.plot_labels(groups[:2]) == {"a": "pointpillars_cpu@synth", "b": "pillarbin_cpu@synth train.max_epochs=40"}
+    assert lb.plot_labels(groups[:1]) == {"a": "pointpillars_cpu@synth eval.every=2 train=cpu"}

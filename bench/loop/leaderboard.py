@@ -605,20 +605,41 @@ def render_csv(lb: Leaderboard) -> str:
 
 # ----------------------------------------------------------------------------- plots
 
+_MARKERS = "osD^v<>ph*"
+
+
+def _style(i: int) -> dict[str, Any]:
+    """Colour and marker of the i-th row: ten colours, then the next marker, so that up to 100
+    rows stay apart in a legend."""
+    return {"color": f"C{i % 10}", "marker": _MARKERS[(i // 10) % len(_MARKERS)]}
+
+
+def plot_labels(groups: Sequence[Group]) -> dict[str, str]:
+    """Legend labels by group key: each label without the overrides that every row shares and
+    without display-only ones (``train.progress``), so that a legend of forty rows stays
+    readable; the tables keep the full labels. Labels that would then read alike stay whole."""
+    words = {g.key: g.label.split(" ") for g in groups}
+    shared = set.intersection(*(set(w[1:]) for w in words.values())) if len(words) > 1 else set()
+    short = {k: " ".join([w[0]] + [x for x in w[1:] if x not in shared and not x.startswith("train.progress=")])
+             for k, w in words.items()}
+    clashes = {v for v in short.values() if list(short.values()).count(v) > 1}
+    return {g.key: g.label if short[g.key] in clashes else short[g.key] for g in groups}
+
+
 def plot_recall(lb: Leaderboard, path: Path, stage: str, metric: str, iou: float) -> Path | None:
     matplotlib.use("Agg", force=False)
 
     key = f"{float(iou):g}"
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-    drawn = 0
-    for g in lb.groups:
+    drawn, names = 0, plot_labels(lb.groups)
+    for i, g in enumerate(lb.groups):
         ks = _dig(g.runs[0], "recall", "ks")
         curves = [_dig(r, "recall", stage, metric, key) for r in g.runs]
         curves = [c for c in curves if c]
         if not ks or not curves:
             continue
         mean = [100 * statistics.fmean(c[j] for c in curves) for j in range(len(ks))]
-        ax.plot(ks, mean, marker="o", ms=3, label=f"{g.label} (n={len(curves)})")
+        ax.plot(ks, mean, ms=3, label=f"{names[g.key]} (n={len(curves)})", **_style(i))
         drawn += 1
     if not drawn:
         plt.close(fig)
@@ -631,12 +652,16 @@ def plot_recall(lb: Leaderboard, path: Path, stage: str, metric: str, iou: float
 
 
 def _save_figure(fig: Any, ax: Any, path: Path) -> Path:
-    """Grid, legend and layout shared by the leaderboard's plots, then an atomic PNG write."""
+    """Grid, legend and layout shared by the leaderboard's plots, then an atomic PNG write. The
+    legend goes below the axes, one row a line: inside them, a leaderboard of forty rows hid its
+    data (and its labels ran off the figure) until 2026-12-25."""
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=6)
     fig.tight_layout()
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="upper left", bbox_to_anchor=(0.0, 0.0), fontsize=6, frameon=False)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
+        fig.savefig(tmp, format="png", bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -645,16 +670,16 @@ def plot_ap_fps(lb: Leaderboard, path: Path, main: dict[str, str], ap_set: str) 
     matplotlib.use("Agg", force=False)
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-    devices, drawn = set(), 0
-    for g in lb.groups:
+    devices, drawn, names = set(), 0, plot_labels(lb.groups)
+    for i, g in enumerate(lb.groups):
         s = ap_stat(g, main["cls"], main["metric"], ap_set, main["difficulty"])
         fps = _speed_stat(g, "speed", "fps")
         if s.mean is None or fps.mean is None:
             continue
         devices |= {str(_dig(r, "speed", "device")) for r in g.runs}
         yerr = [[s.mean - s.lo], [s.hi - s.mean]] if s.lo is not None else None
-        ax.errorbar([fps.mean], [s.mean], yerr=yerr, xerr=[[fps.sd or 0], [fps.sd or 0]], fmt="o", capsize=3,
-                    label=g.label)
+        ax.errorbar([fps.mean], [s.mean], yerr=yerr, xerr=[[fps.sd or 0], [fps.sd or 0]], linestyle="none",
+                    capsize=3, label=names[g.key], **_style(i))
         drawn += 1
     if not drawn:
         plt.close(fig)
@@ -670,7 +695,7 @@ def plot_curves(lb: Leaderboard, path: Path, main: dict[str, str], ap_set: str) 
     matplotlib.use("Agg", force=False)
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), dpi=110, sharey=True)
-    drawn = 0
+    drawn, names = 0, plot_labels(lb.groups)
     for i, g in enumerate(lb.groups):
         for j, r in enumerate(g.runs):
             pts = [p for p in r.get("curve") or []
@@ -679,9 +704,9 @@ def plot_curves(lb: Leaderboard, path: Path, main: dict[str, str], ap_set: str) 
                 continue
             y = [_dig(p, "ap", main["cls"], main["metric"], ap_set, main["difficulty"]) for p in pts]
             style = "-" if _dig(r, "stop", "plateau_reached") is True else "--"
-            label = f"{g.label} ({plateau_mark(g)})" if j == 0 else None
+            label = f"{names[g.key]} ({plateau_mark(g)})" if j == 0 else None
             for ax, key, scale in ((axes[0], "epoch", 1.0), (axes[1], "train_cpu_s", 1 / 60)):
-                ax.plot([p[key] * scale for p in pts], y, style, marker="o", ms=2, color=f"C{i % 10}", label=label)
+                ax.plot([p[key] * scale for p in pts], y, style, ms=2, label=label, **_style(i))
             drawn += 1
     if not drawn:
         plt.close(fig)
