@@ -1,0 +1,7 @@
+- seed=2
+- threads=1
+- train.progress=false
+- results_dir=results/road_plane
+- train.speed.bf16_stages=[backbone]
+- dataset.gt_sampling.use_road_plane=false
+- resume=true
