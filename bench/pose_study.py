@@ -51,6 +51,7 @@ from bench.io_atomic import atomic_write_json, atomic_write_text
 from bench.loop import checkpoint as ckpt
 from bench.loop.engine import resolve_device
 from bench.loop.metrics import git_info
+from bench.loop.timing import sync_device
 from bench.pose import plots as P
 from bench.pose.extract import ExtractConfig, check_tau
 from bench.pose.filter import FilterConfig
@@ -147,12 +148,11 @@ def _training_summary(checkpoint: str) -> dict[str, Any] | None:
 
 
 def _predictor(det: torch.nn.Module, device: str):
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
 
     def predict(points: torch.Tensor):
         with torch.no_grad():
             out = det.predict([points.to(device)])[0]
-        sync()  # timing must include the device's work
+        sync_device(device)  # timing must include the device's work
         return out
     return predict
 

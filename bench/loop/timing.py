@@ -40,9 +40,11 @@ from torch import Tensor, nn
 from torch.utils.flop_counter import FlopCounterMode
 
 
-def _sync(device: str) -> None:
+def sync_device(device: str) -> None:
+    """Wait for ``device``'s queued work (CUDA runs asynchronously), so that a clock reading
+    after it includes that work; nothing to wait for on the CPU."""
     if device.startswith("cuda"):
-        torch.cuda.synchronize()
+        torch.cuda.synchronize(torch.device(device))
 
 
 def _percentile(values: Sequence[float], q: float) -> float:
@@ -92,7 +94,7 @@ def _pipeline_times(stages: Sequence[tuple[str, Callable[[Any], Any]]], points: 
     for name, fn in stages:
         t0 = time.perf_counter()
         x = fn(x)
-        _sync(device)
+        sync_device(device)
         times[name] = (time.perf_counter() - t0) * 1e3
     return times
 
@@ -103,7 +105,7 @@ def _stage_times(detector: nn.Module, points: Tensor, device: str) -> dict[str, 
     marks = [time.perf_counter()]
 
     def mark() -> None:
-        _sync(device)
+        sync_device(device)
         marks.append(time.perf_counter())
 
     if hasattr(detector, "segmenter") and hasattr(detector, "paint"):   # PaintedDetector
@@ -153,11 +155,11 @@ def measure_speed(detector: nn.Module, clouds: Sequence[Tensor], device: str, wa
         with torch.inference_mode(), autocast():
             for i in range(warmup):
                 detector.predict([frame(i)])
-            _sync(device)
+            sync_device(device)
             for i in range(iterations):
                 t0 = time.perf_counter()
                 detector.predict([frame(i)])
-                _sync(device)
+                sync_device(device)
                 total.append((time.perf_counter() - t0) * 1e3)
             for i in range(iterations):
                 for k, v in _stage_times(detector, frame(i), device).items():

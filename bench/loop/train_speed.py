@@ -45,7 +45,7 @@ from bench.io_atomic import atomic_write_json
 from bench.loop import engine, metrics, seeding
 from bench.loop.engine import build_optimizer
 from bench.loop.memory import PeakMemory
-from bench.loop.timing import cpu_flags, device_name, has_bf16_units
+from bench.loop.timing import cpu_flags, device_name, has_bf16_units, sync_device
 from models.build import build_detector
 from models.detector import BF16_STAGES
 
@@ -201,28 +201,21 @@ class VariantTimes:
     per_round: list[float] = field(default_factory=list)   # median total step time of each round
 
 
-def _synchronizer(device: str) -> Callable[[], None]:
-    """What makes a clock reading mean the device's work is done: CUDA runs asynchronously."""
-    if device.startswith("cuda"):
-        return lambda: torch.cuda.synchronize(torch.device(device))
-    return lambda: None
-
-
 def _timed_step(model: nn.Module, optimizer: torch.optim.Optimizer, batch: Any, t: VariantTimes,
-                grad_clip: float | None, sync: Callable[[], None] = lambda: None) -> None:
-    sync()
+                grad_clip: float | None, device: str = "cpu") -> None:
+    sync_device(device)
     t0 = time.perf_counter()
     loss = model.loss(batch.points, batch.boxes, batch.labels)["loss"]
-    sync()
+    sync_device(device)
     t1 = time.perf_counter()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    sync()
+    sync_device(device)
     t2 = time.perf_counter()
     if grad_clip:
         nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     optimizer.step()
-    sync()
+    sync_device(device)
     t3 = time.perf_counter()
     t.forward.append(t1 - t0)
     t.backward.append(t2 - t1)
@@ -267,7 +260,6 @@ def benchmark(model: nn.Module, batches: Sequence[Any], variants: Mapping[str, S
     the reported ratio is the median over rounds (with min and max).
     """
     names = list(variants)
-    sync = _synchronizer(device)
     if device != "cpu":
         batches = [b.to(device) for b in batches]
     runs = {}
@@ -277,7 +269,7 @@ def benchmark(model: nn.Module, batches: Sequence[Any], variants: Mapping[str, S
         opt, _ = build_optimizer(m, lr=lr, weight_decay=0.01, total_steps=10_000)
         runs[name] = (m, opt, VariantTimes())
         for i in range(warmup):  # oneDNN / cuDNN pick kernels on first use: keep that out of the timings
-            _timed_step(m, opt, batches[i % len(batches)], VariantTimes(), grad_clip, sync)
+            _timed_step(m, opt, batches[i % len(batches)], VariantTimes(), grad_clip, device)
     k = 0
     for r in range(rounds):
         order = names if r % 2 == 0 else names[::-1]
@@ -285,7 +277,7 @@ def benchmark(model: nn.Module, batches: Sequence[Any], variants: Mapping[str, S
             m, opt, t = runs[name]
             n0 = len(t.total)
             for s in range(steps):
-                _timed_step(m, opt, batches[(k + s) % len(batches)], t, grad_clip, sync)
+                _timed_step(m, opt, batches[(k + s) % len(batches)], t, grad_clip, device)
             t.per_round.append(statistics.median(t.total[n0:]))
         k += steps
     base = names[0]

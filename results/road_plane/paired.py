@@ -1,5 +1,6 @@
 """Per-seed differences between the two arms of results/road_plane (planes - none), from each
-run's metrics.json: Car 3D and BEV AP_R40 moderate, their mean, sd and a paired t statistic.
+run's metrics.json: Car 3D and BEV AP_R40 moderate, their mean, sd, a paired t test and a sign
+test (two-sided p values from scipy.stats).
 
 usage: python results/road_plane/paired.py [RUNS_DIR]      (default results/road_plane/runs)
 """
@@ -9,6 +10,8 @@ import json
 import statistics
 import sys
 from pathlib import Path
+
+from scipy import stats
 
 
 def _arms(runs: Path) -> dict[str, dict[int, dict]]:
@@ -30,9 +33,12 @@ def main(runs: Path) -> None:
         rows = ", ".join(f"seed {s}: {arms['true'][s][metric]['R40']['moderate']:.2f} - "
                          f"{arms['false'][s][metric]['R40']['moderate']:.2f} = {x:+.2f}" for s, x in zip(seeds, d))
         mean, sd = statistics.fmean(d), statistics.stdev(d) if len(d) > 1 else float("nan")
-        t = mean / (sd / len(d) ** 0.5) if len(d) > 1 and sd > 0 else float("nan")
+        t = stats.ttest_1samp(d, 0.0)
+        positive = sum(x > 0 for x in d)
+        sign_p = stats.binomtest(positive, len(d), 0.5).pvalue
         print(f"Car {metric} R40 moderate, planes - none: {rows}; mean {mean:+.2f}, sd {sd:.2f}, "
-              f"paired t {t:.2f} ({len(d) - 1} df), {sum(x > 0 for x in d)} of {len(d)} seeds positive")
+              f"paired t {t.statistic:.2f} ({len(d) - 1} df, p {t.pvalue:.3f}), "
+              f"{positive} of {len(d)} seeds positive (sign test p {sign_p:.3f})")
 
 
 if __name__ == "__main__":
