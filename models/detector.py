@@ -7,12 +7,13 @@ reader can see what flows where and the profiler can time each stage on its own.
 """
 from __future__ import annotations
 
+import copy
 from typing import Any, Callable, Sequence
 
 import torch
 from torch import Tensor, nn
 
-from models.types import BEVGrid, FramePredictions
+from models.types import BEVGrid, FramePredictions, Voxels
 
 BF16_STAGES = ("encoder", "backbone", "head")
 """The stages a detector can run in bf16, training (``train.speed.bf16_stages``) or inference."""
@@ -51,6 +52,31 @@ class TrainSpeedStages:
         if self.training and self.train_channels_last:
             return bev.contiguous(memory_format=torch.channels_last)
         return bev
+
+    def preparer(self, training: bool = True) -> "InputPreparer":
+        """The part of this detector's forward that uses no weight (voxelize; a sparse encoder's
+        rulebook), as a callable a loader worker can run ahead of the step; pass its
+        :class:`Voxels` to ``loss(..., voxels=...)``. ``training``: the voxelizer's mode (its
+        voxel cap differs), a copy's, so the detector's own mode does not matter."""
+        voxelizer = self.voxelizer
+        return InputPreparer(copy.deepcopy(voxelizer).train(training), self.encoder)
+
+
+class InputPreparer:
+    """Clouds -> :class:`Voxels` with, for an encoder that plans one (``encoder.plan``, spconv's
+    :class:`models.encoders.voxel.SparseVoxelEncoder`), the rulebook its forward would build.
+
+    What :meth:`TrainSpeedStages.preparer` returns; picklable with the encoder it plans for.
+    """
+
+    def __init__(self, voxelizer: nn.Module, encoder: nn.Module) -> None:
+        self.voxelizer = voxelizer
+        self.plan = getattr(encoder, "plan", None)
+
+    @torch.no_grad()
+    def __call__(self, points: Sequence[Tensor]) -> Voxels:
+        voxels = self.voxelizer(points)
+        return voxels._replace(rulebook=self.plan(voxels)) if self.plan is not None else voxels
 
 
 class Detector(TrainSpeedStages, nn.Module):
@@ -98,19 +124,22 @@ class Detector(TrainSpeedStages, nn.Module):
         """Every stage, but the encoder only where it can run in bf16 (not spconv's)."""
         return BF16_STAGES if getattr(self.encoder, "bf16", True) else BF16_STAGES[1:]
 
-    def bev_features(self, points: Sequence[Tensor]) -> Tensor:
-        """Backbone output (B, C_bb, H, W) for a batch of clouds (N_i, 4) (what the head reads)."""
+    def bev_features(self, points: Sequence[Tensor], voxels: Voxels | None = None) -> Tensor:
+        """Backbone output (B, C_bb, H, W) for a batch of clouds (N_i, 4) (what the head reads);
+        ``voxels``: the clouds' voxels prepared ahead (:meth:`preparer`), else voxelized here."""
+        voxels = self.voxelizer(points) if voxels is None else voxels
         if not (self.train_bf16_stages or self.train_channels_last):
-            return self.backbone(self.encoder(self.voxelizer(points)))
-        bev = self._run("encoder", self.encoder, self.voxelizer(points))
+            return self.backbone(self.encoder(voxels))
+        bev = self._run("encoder", self.encoder, voxels)
         return self._run("backbone", self.backbone, self._bev_layout(bev))
 
-    def forward(self, points: Sequence[Tensor]) -> Any:
+    def forward(self, points: Sequence[Tensor], voxels: Voxels | None = None) -> Any:
         """Raw head output for a batch of clouds, each (N_i, 4) in the LiDAR frame."""
-        return self._run("head", self.head, self.bev_features(points))
+        return self._run("head", self.head, self.bev_features(points, voxels))
 
-    def loss(self, points: Sequence[Tensor], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
-        return self.head.loss(self(points), gt_boxes, gt_labels)
+    def loss(self, points: Sequence[Tensor], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor],
+             voxels: Voxels | None = None) -> dict[str, Tensor]:
+        return self.head.loss(self(points, voxels), gt_boxes, gt_labels)
 
     @torch.no_grad()
     def predict(self, points: Sequence[Tensor]) -> list[FramePredictions]:

@@ -12,7 +12,7 @@ row 0 at ``y_min`` and column 0 at ``x_min`` (OpenPCDet's layout).
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -27,6 +27,9 @@ class Voxels(NamedTuple):
     coords:     (V, 4) int64, (batch index, z, y, x) cell indices, as spconv orders them.
     batch_size: frames in the batch.
     grid_shape: (nz, ny, nx) cells of the voxel grid.
+    rulebook:   the sparse encoder's rulebook for these ``coords``, computed ahead
+                (:meth:`models.detector.Detector.prepare`, e.g. in a loader worker), or None
+                (the encoder builds its own; always None for pillars).
     """
 
     features: Tensor
@@ -34,6 +37,7 @@ class Voxels(NamedTuple):
     coords: Tensor
     batch_size: int
     grid_shape: tuple[int, int, int]
+    rulebook: Any = None
 
 
 class BEVGrid(NamedTuple):

@@ -369,6 +369,26 @@ def test_train_speed_options_run_the_rpn_in_bf16_and_refuse_the_sparse_encoder()
         T.apply(copy.deepcopy(plain), T.SpeedOptions(("encoder", "backbone")), "cpu")
 
 
+def test_prepared_voxels_and_rulebook_train_the_same_step():
+    """train.speed.prepare_in_loader reaches PV-RCNN++ (its sparse encoder is SECOND-lite's):
+    the same losses and gradients, bit for bit, from inputs prepared ahead."""
+    import copy
+
+    torch.manual_seed(0)
+    det = build_detector(compose_model("pv_rcnn_pp_cpu", TINY + ["model.detector.roi_head.dropout=0.0"])).train()
+    frames = [_frame(s) for s in (0, 1)]
+    args = ([f[0] for f in frames], [f[1] for f in frames], [f[2] for f in frames])
+    voxels = det.preparer()(args[0])
+    assert voxels.rulebook is not None and len(voxels.rulebook.calls) == 8
+    grads = []
+    for d, v in ((copy.deepcopy(det), None), (det, voxels)):
+        torch.manual_seed(1)
+        loss = d.loss(*args, voxels=v)["loss"]
+        loss.backward()
+        grads.append([loss.detach()] + [p.grad for p in d.parameters() if p.grad is not None])
+    assert len(grads[0]) == len(grads[1]) and all(torch.equal(a, b) for a, b in zip(*grads))
+
+
 def test_overfits_two_tiny_frames():
     torch.manual_seed(0)
     det = build_detector(compose_model("pv_rcnn_pp_cpu", TINY + ["model.detector.roi_head.dropout=0.0"]))

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from torch import Tensor
@@ -66,7 +67,9 @@ class Sample:
 @dataclass
 class Batch:
     """A collated batch: lists keep each frame's variable-sized cloud and boxes (and, for
-    segmentation training, each cloud's per-point labels; empty otherwise)."""
+    segmentation training, each cloud's per-point labels; empty otherwise). ``voxels``: the
+    detector's inputs prepared by the loader (:class:`models.types.Voxels`, with a sparse
+    encoder's rulebook; ``train.speed.prepare_in_loader``), else None. They stay on the CPU."""
 
     frame_ids: list[str]
     points: list[Tensor]
@@ -74,11 +77,15 @@ class Batch:
     labels: list[Tensor]
     difficulty: list[Tensor] = field(default_factory=list)
     point_labels: list[Tensor] = field(default_factory=list)
+    voxels: Any = None
 
     def __len__(self) -> int:
         return len(self.frame_ids)
 
     def to(self, device) -> "Batch":
+        if self.voxels is not None and not str(device).startswith("cpu"):
+            raise ValueError(f"a batch with voxels prepared by the loader (train.speed.prepare_in_loader) "
+                             f"trains on the CPU only, not on {device}")
         return Batch(self.frame_ids, [p.to(device) for p in self.points], [b.to(device) for b in self.boxes],
                      [l.to(device) for l in self.labels], [d.to(device) for d in self.difficulty],
-                     [p.to(device) for p in self.point_labels])
+                     [p.to(device) for p in self.point_labels], self.voxels)

@@ -57,6 +57,11 @@ def config_group_key(config: dict[str, Any]) -> str:
                             ("eval", ("every", "metric"))):
             if isinstance(pruned.get(block), dict):
                 pruned[block] = {k: v for k, v in pruned[block].items() if k not in keys}
+    # Inputs prepared by the loader (train.speed.prepare_in_loader) give the same arithmetic, bit
+    # for bit (tests/test_sparse_rulebook.py): where the work runs is not configuration.
+    speed = (pruned.get("train") or {}).get("speed")
+    if isinstance(speed, dict) and "prepare_in_loader" in speed:
+        pruned["train"] = {**pruned["train"], "speed": {k: v for k, v in speed.items() if k != "prepare_in_loader"}}
     blob = json.dumps(pruned, sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 

@@ -112,6 +112,20 @@ def make_loader(dataset: Dataset, batch_size: int, shuffle: bool, num_workers: i
                       persistent_workers=False)
 
 
+class PreparingCollate:
+    """:func:`collate`, then ``prepare`` (a detector's ``preparer()``: voxelize, plan a sparse
+    encoder's rulebook) on the batch's clouds, so a loader worker does it while the step before
+    runs (``train.speed.prepare_in_loader``); the batch carries the result as ``voxels``."""
+
+    def __init__(self, prepare: Callable[[list[Tensor]], Any]) -> None:
+        self.prepare = prepare
+
+    def __call__(self, samples: Sequence[Any]) -> Batch:
+        batch = collate(samples)
+        batch.voxels = self.prepare(batch.points)
+        return batch
+
+
 def batches_per_epoch(n_frames: int, batch_size: int, drop_last: bool, cap: int | None) -> int:
     """Optimizer steps per epoch (the one-cycle schedule's length is epochs times this)."""
     n = n_frames // batch_size if drop_last else -(-n_frames // batch_size)
@@ -289,14 +303,17 @@ def _finite_terms(losses: dict[str, Tensor], where: str) -> dict[str, float]:
     return terms
 
 
-def loss_inputs(model: nn.Module, batch: Batch) -> tuple[list[Tensor], ...]:
-    """What ``model.loss`` takes from a batch: (points, boxes, labels) for a detector,
-    (points, point_labels) for a segmentation network (``task = "segmentation"``)."""
+def loss_inputs(model: nn.Module, batch: Batch) -> tuple[Any, ...]:
+    """What ``model.loss`` takes from a batch: (points, boxes, labels) for a detector, and the
+    voxels the loader prepared when it did; (points, point_labels) for a segmentation network
+    (``task = "segmentation"``)."""
     if getattr(model, "task", "detection") == "segmentation":
         if len(batch.point_labels) != len(batch.points):
             raise ValueError(f"a segmentation model needs per-point labels, but the batch has "
                              f"{len(batch.point_labels)} label tensors for {len(batch.points)} clouds")
         return batch.points, batch.point_labels
+    if batch.voxels is not None:
+        return batch.points, batch.boxes, batch.labels, batch.voxels
     return batch.points, batch.boxes, batch.labels
 
 

@@ -34,7 +34,7 @@ import math
 import shutil
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -95,11 +95,11 @@ def _speed_options(options: train_speed.SpeedOptions, state: dict[str, Any] | No
     rank finds it faster). Returns the options and the record of the decision (None: not auto)."""
     if not options.auto_bf16:
         return options, None
-    base = train_speed.SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
+    base = replace(options, bf16_stages=(), auto_bf16=False)
     recorded = ((state or {}).get("meta") or {}).get("speed")
     if recorded is not None:
         stages = tuple(recorded.get("bf16_stages") or ())
-        return (train_speed.SpeedOptions(stages, options.channels_last, options.batch_targets),
+        return (replace(base, bf16_stages=stages),
                 {"measured": False, "chose_bf16": bool(stages), "reason": "kept from the checkpoint resumed"})
     # The batches come from the per-sample generators of epoch 0; the loop reseeds every epoch,
     # so measuring leaves the run as it would have been.
@@ -274,9 +274,10 @@ class _Epochs:
         resumed RNG and loss sums when it continues an interrupted epoch."""
         t, ctx, opt = self.cfg.train, self.ctx, self.opt
         seeding.seed_everything(seeding.epoch_seed(self.cfg.seed, epoch))
+        collate = engine.PreparingCollate(self.model.preparer()) if self.speed.prepare_in_loader else None
         loader = engine.make_loader(self.train_ds, self.local_batch, shuffle=True, num_workers=t.num_workers,
                                     seed=self.cfg.seed, epoch=epoch, start_batch=start_batch, drop_last=t.drop_last,
-                                    rank=ctx.rank, world_size=ctx.world_size)
+                                    rank=ctx.rank, world_size=ctx.world_size, collate_fn=collate)
         wall0, cpu0 = time.perf_counter(), cpu_seconds()
         res = engine.train_one_epoch(
             self.model, loader, opt.optimizer, opt.scheduler, device=self.device, epoch=epoch,

@@ -32,7 +32,7 @@ from __future__ import annotations
 import copy
 import statistics
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -61,6 +61,10 @@ class SpeedOptions:
     channels_last: bool = False
     batch_targets: bool = False
     auto_bf16: bool = False        # bf16_stages=auto, not yet resolved (resolve_auto)
+    prepare_in_loader: bool = False
+    """The loader's workers voxelize each batch and plan a sparse encoder's rulebook
+    (``Detector.preparer``), so the step starts from prepared voxels: the same arithmetic,
+    less of it in the step (CPU only; ``apply`` turns it off elsewhere)."""
 
     @classmethod
     def from_config(cls, node: Mapping[str, Any] | None, where: str = "train.speed") -> "SpeedOptions":
@@ -68,12 +72,14 @@ class SpeedOptions:
         if node is None:
             return cls()
         d = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else dict(node)
-        unknown = sorted(set(d) - {"bf16_stages", "channels_last", "batch_targets"})
+        keys = ("bf16_stages", "channels_last", "batch_targets", "prepare_in_loader")
+        unknown = sorted(set(d) - set(keys))
         if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; valid: bf16_stages, channels_last, batch_targets")
+            raise ValueError(f"{where}: unknown key(s) {unknown}; valid: {', '.join(keys)}")
+        prepare = bool(d.get("prepare_in_loader", False))
         if d.get("bf16_stages") == "auto":
             return cls(channels_last=bool(d.get("channels_last", False)),
-                       batch_targets=bool(d.get("batch_targets", False)), auto_bf16=True)
+                       batch_targets=bool(d.get("batch_targets", False)), auto_bf16=True, prepare_in_loader=prepare)
         if isinstance(d.get("bf16_stages"), str):
             raise ValueError(f"{where}.bf16_stages={d['bf16_stages']!r}: a list of stages from {list(BF16_STAGES)} or 'auto'")
         stages = tuple(d.get("bf16_stages") or ())
@@ -81,11 +87,11 @@ class SpeedOptions:
         if bad:
             raise ValueError(f"{where}.bf16_stages={list(stages)}: unknown stage(s) {bad}; choose from {list(BF16_STAGES)}")
         return cls(bf16_stages=stages, channels_last=bool(d.get("channels_last", False)),
-                   batch_targets=bool(d.get("batch_targets", False)))
+                   batch_targets=bool(d.get("batch_targets", False)), prepare_in_loader=prepare)
 
     def as_dict(self) -> dict[str, Any]:
         return {"bf16_stages": list(self.bf16_stages), "channels_last": self.channels_last,
-                "batch_targets": self.batch_targets}
+                "batch_targets": self.batch_targets, "prepare_in_loader": self.prepare_in_loader}
 
     @property
     def label(self) -> str:
@@ -93,6 +99,7 @@ class SpeedOptions:
         parts += ["bf16[auto]"] if self.auto_bf16 else []
         parts += ["channels_last"] if self.channels_last else []
         parts += ["batch_targets"] if self.batch_targets else []
+        parts += ["prepare_in_loader"] if self.prepare_in_loader else []
         return ",".join(parts) or "fp32"
 
 
@@ -116,7 +123,10 @@ def apply(model: nn.Module, options: SpeedOptions, device: str) -> SpeedOptions:
     if not device.startswith("cpu") or not hasattr(model, "train_bf16_stages"):
         options = SpeedOptions(batch_targets=options.batch_targets)
     elif not bf16_applies(model, device):
-        options = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
+        options = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets,
+                               prepare_in_loader=options.prepare_in_loader)
+    if options.prepare_in_loader and not hasattr(model, "preparer"):
+        options = replace(options, prepare_in_loader=False)
     if options.bf16_stages:   # (a model here has the detector's stages: see the branches above)
         model.check_bf16_stages(options.bf16_stages, "train.speed.bf16_stages")
     model.train_bf16_stages = tuple(options.bf16_stages)
@@ -142,7 +152,7 @@ def resolve_auto(model: nn.Module, batches: Callable[[], Sequence[Any]], options
     the probe's minute would only confirm a slowdown. Returns the resolved options and what was
     measured (metrics.json ``train.speed.bf16_auto``).
     """
-    base = SpeedOptions(channels_last=options.channels_last, batch_targets=options.batch_targets)
+    base = replace(options, bf16_stages=(), auto_bf16=False)
     record: dict[str, Any] = {"candidate": list(AUTO_BF16_STAGES), "min_speedup": AUTO_MIN_SPEEDUP}
     if not bf16_applies(model, device):
         return base, {**record, "measured": False, "chose_bf16": False,
@@ -154,7 +164,7 @@ def resolve_auto(model: nn.Module, batches: Callable[[], Sequence[Any]], options
                       "reason": "this CPU has no bf16 units (no AVX512-BF16 or AMX in its flags): "
                                 "bf16 would be emulated, slower than float32"}
     data = list(batches())
-    fast = SpeedOptions(AUTO_BF16_STAGES, options.channels_last, options.batch_targets)
+    fast = replace(base, bf16_stages=AUTO_BF16_STAGES)
     res = benchmark(model, data, {"fp32": base, "bf16": fast}, rounds=rounds, steps=steps,
                     batch_size=len(data[0]))
     sp = res["variants"]["bf16"]["speedup_vs_baseline"]
@@ -205,7 +215,7 @@ def _timed_step(model: nn.Module, optimizer: torch.optim.Optimizer, batch: Any, 
                 grad_clip: float | None, device: str = "cpu") -> None:
     sync_device(device)
     t0 = time.perf_counter()
-    loss = model.loss(batch.points, batch.boxes, batch.labels)["loss"]
+    loss = model.loss(*engine.loss_inputs(model, batch))["loss"]
     sync_device(device)
     t1 = time.perf_counter()
     optimizer.zero_grad(set_to_none=True)

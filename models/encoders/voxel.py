@@ -18,6 +18,7 @@ from typing import Any, Sequence
 
 from torch import Tensor, nn
 
+from models.encoders.sparse_rulebook import Rulebook, install_rulebook_replay, plan_rulebook, replaying
 from models.encoders.spconv_shim import apply_spconv_cpu_shim
 from models.encoders.voxelize import grid_shape_of
 from models.types import BEVGrid, Voxels
@@ -29,6 +30,7 @@ except ImportError as err:  # spconv is an optional dependency (pip install lida
     _SPCONV_ERROR = err
 else:
     apply_spconv_cpu_shim()
+    install_rulebook_replay()
 
 
 def _bn(c: int) -> nn.BatchNorm1d:
@@ -113,6 +115,19 @@ class SparseVoxelEncoder(nn.Module):
     def forward(self, voxels: Voxels) -> Tensor:
         return self.forward_multi_scale(voxels)[0]
 
+    def _stages(self) -> tuple[nn.Module, ...]:
+        """The sparse stages in the order the forward runs them (the rulebook is planned along it)."""
+        return (self.conv_input, self.conv1, self.conv2, self.conv3, self.conv4, self.conv_out)
+
+    def plan(self, voxels: Voxels) -> Rulebook | None:
+        """The rulebook this encoder's forward builds for ``voxels`` (None for an empty batch),
+        computed without running a layer: what a loader worker can do ahead of the step
+        (:mod:`models.encoders.sparse_rulebook`). Depends on no weight, only on geometry."""
+        if len(voxels.coords) == 0:
+            return None
+        layers = [m for st in self._stages() for m in st.modules() if isinstance(m, spconv.conv.SparseConvolution)]
+        return plan_rulebook(layers, voxels.coords, voxels.batch_size, self.sparse_shape)
+
     def forward_multi_scale(self, voxels: Voxels) -> tuple[Tensor, dict[str, Any]]:
         """The BEV map of :meth:`forward` and the sparse stages it came through.
 
@@ -126,12 +141,15 @@ class SparseVoxelEncoder(nn.Module):
             # spconv cannot run on an empty tensor; an empty cloud has an all-zero BEV map.
             w = self.conv_input[0].weight
             return w.new_zeros((voxels.batch_size, self.out_channels, ny, nx)), {}
+        # With a rulebook planned ahead, its first call checks these coords against the plan's.
         x = spconv.SparseConvTensor(self.vfe(voxels), voxels.coords.int(), self.sparse_shape, voxels.batch_size)
         stages = {}
-        x = self.conv_input(x)
-        for k in range(1, 5):
-            x = getattr(self, f"conv{k}")(x)
-            stages[f"x_conv{k}"] = x
-        dense = self.conv_out(x).dense()                                      # (B, C, D, H, W)
+        with replaying(voxels.rulebook):
+            x = self.conv_input(x)
+            for k in range(1, 5):
+                x = getattr(self, f"conv{k}")(x)
+                stages[f"x_conv{k}"] = x
+            x = self.conv_out(x)
+        dense = x.dense()                                                     # (B, C, D, H, W)
         b, c, d, h, w = dense.shape
         return dense.reshape(b, c * d, h, w), stages

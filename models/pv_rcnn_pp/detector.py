@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from models.detector import TrainSpeedStages, _build_backbone
 from models.pv_rcnn_pp.keypoints import Keypoints, SparseStage
 from models.two_stage.proposals import RoIs
-from models.types import BEVGrid, Detections, FramePredictions
+from models.types import BEVGrid, Detections, FramePredictions, Voxels
 
 
 class FirstStage(NamedTuple):
@@ -106,9 +106,10 @@ class PVRCNNPlusPlus(TrainSpeedStages, nn.Module):
     train_bf16_capable = ("backbone", "head")
 
     # -- stages -------------------------------------------------------------------------------
-    def first_stage(self, points: Sequence[Tensor]) -> FirstStage:
-        """Voxelize, sparse encoder (keeping its stages), RPN, center head."""
-        bev, stages = self.encoder.forward_multi_scale(self.voxelizer(points))
+    def first_stage(self, points: Sequence[Tensor], voxels: Voxels | None = None) -> FirstStage:
+        """Voxelize (unless ``voxels`` were prepared ahead), sparse encoder (keeping its
+        stages), RPN, center head."""
+        bev, stages = self.encoder.forward_multi_scale(self.voxelizer(points) if voxels is None else voxels)
         sparse = {k: SparseStage(v.indices.long(), v.features) for k, v in stages.items()}
         rpn = self._run("backbone", self.backbone, self._bev_layout(bev))
         return FirstStage(bev, sparse, self._run("head", self.head, rpn))
@@ -145,10 +146,11 @@ class PVRCNNPlusPlus(TrainSpeedStages, nn.Module):
         first = self.first_stage(points)
         return self.second_stage(points, first, self.propose(first, num_rois))
 
-    def loss(self, points: Sequence[Tensor], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
+    def loss(self, points: Sequence[Tensor], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor],
+             voxels: Voxels | None = None) -> dict[str, Tensor]:
         """'loss' = center head + keypoint foreground + RoI head (OpenPCDet's ``get_training_loss``);
-        also each part and its own terms."""
-        first = self.first_stage(points)
+        also each part and its own terms. ``voxels``: prepared ahead (``preparer``), or None."""
+        first = self.first_stage(points, voxels)
         rpn = self.head.loss(first.head, gt_boxes, gt_labels)
         rois = self.propose(first)
         targets = self.roi_head.assign_targets(rois, gt_boxes, gt_labels)

@@ -40,6 +40,10 @@ train:
     bf16_stages: []
     channels_last: false
     batch_targets: false
+    # The loader's worker voxelizes each batch and plans a sparse encoder's rulebook (spconv's
+    # index pairs, 11-20 % of SECOND-lite's step) while the step before runs: the same model bit
+    # for bit, so it is not part of a run's config_key.
+    prepare_in_loader: false
   # Stop at a plateau of the learning curve (needs eval.every; docs/learning_curves.md): when the
   # last `patience` evaluations of eval.metric are no better than the earlier best by more than its
   # bootstrap 95 % half-width (or plateau_min_delta AP points, the larger), or at max_epochs.

@@ -20,6 +20,10 @@ optimizer step of three variants of the same initial model, the order alternatin
 * ``now_bf16_cl``: ``now_bf16`` with channels-last 2D convolutions, the options of the main job's
   ``train=quickstart`` where its ``auto`` picks bf16 (added 2026-12-22; records made before have
   three variants).
+* ``now_bf16_cl_prep``: ``now_bf16_cl`` starting from the batch's voxels (and a sparse encoder's
+  rulebook) prepared before the step, as ``train.speed.prepare_in_loader`` has the loader's
+  worker do (added 2026-12-25). The preparation is not in this step's time: it is data loading,
+  timed end to end with the loader by ``prepare_in_loader.py``.
 
 ``models``: a comma-separated subset of the three (default all).
 
@@ -29,6 +33,7 @@ training phase. Writes OUT.json (per-round medians, within-round ratios to ``fil
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import json
 import statistics
@@ -71,7 +76,15 @@ VARIANTS = {  # name: (select the old paths, speed options, seconds between chil
     "now": (False, SpeedOptions(batch_targets=False), 1.0),
     "now_bf16": (False, SpeedOptions(bf16_stages=("backbone",), batch_targets=False), 1.0),
     "now_bf16_cl": (False, SpeedOptions(bf16_stages=("backbone",), channels_last=True, batch_targets=False), 1.0),
+    "now_bf16_cl_prep": (False, SpeedOptions(bf16_stages=("backbone",), channels_last=True, batch_targets=False,
+                                             prepare_in_loader=True), 1.0),
 }
+
+
+def prepared(model: torch.nn.Module, batches: list) -> list:
+    """The batches with the voxels (and rulebook) a ``prepare_in_loader`` worker would add."""
+    prepare = model.preparer()
+    return [dataclasses.replace(b, voxels=prepare(b.points)) for b in batches]
 
 
 def model_and_batches(name: str) -> tuple[torch.nn.Module, list]:
@@ -94,17 +107,18 @@ def bench_model(name: str, rounds: int, steps: int) -> dict:
         if old:
             as_filed(m)
         opt, _ = build_optimizer(m, lr=0.003, weight_decay=0.01, total_steps=10_000)
+        data = prepared(m, batches) if opts.prepare_in_loader else batches
         for i in range(2):  # oneDNN picks its kernels on first use
-            _timed_step(m, opt, batches[i], VariantTimes(), 10.0)
-        runs[v] = (m, opt, VariantTimes())
+            _timed_step(m, opt, data[i], VariantTimes(), 10.0)
+        runs[v] = (m, opt, VariantTimes(), data)
     names = list(VARIANTS)
     for r in range(rounds):
         for v in (names if r % 2 == 0 else names[::-1]):
-            m, opt, t = runs[v]
+            m, opt, t, data = runs[v]
             n0 = len(t.total)
             with PeakMemory(children_every_s=VARIANTS[v][2]):
                 for s in range(steps):
-                    _timed_step(m, opt, batches[(r * steps + s) % len(batches)], t, 10.0)
+                    _timed_step(m, opt, data[(r * steps + s) % len(data)], t, 10.0)
             t.per_round.append(statistics.median(t.total[n0:]))
     out = {}
     for v in names:
