@@ -137,7 +137,7 @@ class _Replay:
 
 
 def _same_sites(a: Tensor, b: Tensor) -> bool:
-    if a.shape != b.shape:
+    if a.shape != b.shape or a.dtype != b.dtype:
         return False
     return (a.data_ptr() == b.data_ptr() and a.stride() == b.stride()) or torch.equal(a, b)
 

@@ -20,6 +20,10 @@ set's train split (those of ``before_after.py``):
 * ``ddp2_own_bn``, ``ddp2_own_bn_bf16_cl``: ``ddp2`` and ``ddp2_bf16_cl`` without synchronised BatchNorm (each rank's statistics over its own
   2 frames: ``dist.sync_bn=false``, a different model from one process's), to see what the
   statistics' all-reduces cost.
+* ``now_bf16_cl_prep``, ``ddp2_own_bn_bf16_cl_prep`` (added 2026-12-25): ``now_bf16_cl`` and
+  ``ddp2_own_bn_bf16_cl`` starting from voxels and rulebook prepared before the step, as
+  ``train.speed.prepare_in_loader``'s worker prepares them (not in the step's time here: see
+  ``prepare_in_loader.py`` for the loop end to end).
 
 Rounds interleave every variant (the order alternating); a variant's ratio is ``filed``'s median
 step over its own in the same round. A DDP step is rank 0's forward + backward (with the gradient
@@ -43,7 +47,7 @@ import torch.multiprocessing as mp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from before_after import VARIANTS as FILED_VARIANTS  # noqa: E402
-from before_after import as_filed, model_and_batches  # noqa: E402
+from before_after import as_filed, model_and_batches, prepared  # noqa: E402
 
 from bench import distributed as D  # noqa: E402
 from bench.data.types import Batch  # noqa: E402
@@ -53,10 +57,11 @@ from bench.loop.engine import build_optimizer  # noqa: E402
 from bench.loop.train_speed import VariantTimes, _timed_step, apply  # noqa: E402
 
 LOCAL = {"filed": FILED_VARIANTS["filed"][1], "now": FILED_VARIANTS["now"][1],
-         "now_bf16_cl": FILED_VARIANTS["now_bf16_cl"][1]}
+         "now_bf16_cl": FILED_VARIANTS["now_bf16_cl"][1], "now_bf16_cl_prep": FILED_VARIANTS["now_bf16_cl_prep"][1]}
 RANKED = {"ddp2": FILED_VARIANTS["now"][1], "ddp2_bf16_cl": FILED_VARIANTS["now_bf16_cl"][1],
           "ddp2_own_bn": FILED_VARIANTS["now"][1],   # BatchNorm statistics of each rank's 2 frames
-          "ddp2_own_bn_bf16_cl": FILED_VARIANTS["now_bf16_cl"][1]}
+          "ddp2_own_bn_bf16_cl": FILED_VARIANTS["now_bf16_cl"][1],
+          "ddp2_own_bn_bf16_cl_prep": FILED_VARIANTS["now_bf16_cl_prep"][1]}
 
 
 def half(batch: Batch, rank: int, ranks: int) -> Batch:
@@ -82,16 +87,18 @@ def worker(rank: int, ranks: int, port: int, blob: str, conn) -> None:
         loss = D.wrap_ddp(m, ctx)
         opt, _ = build_optimizer(m, lr=0.003, weight_decay=0.01, total_steps=10_000)
         shim = SimpleNamespace(loss=loss, parameters=m.parameters)
+        halves = [half(b, rank, ranks) for b in state["batches"]]
+        data = prepared(m, halves) if opts.prepare_in_loader else halves
         for i in range(2):
-            _timed_step(shim, opt, half(state["batches"][i], rank, ranks), VariantTimes(), 10.0)
-        runs[v] = (shim, opt)
+            _timed_step(shim, opt, data[i], VariantTimes(), 10.0)
+        runs[v] = (shim, opt, data)
     conn.send("ready")
     while (msg := conn.recv()) != "stop":
         v, r, steps = msg
-        shim, opt = runs[v]
+        shim, opt, data = runs[v]
         t = VariantTimes()
         for s in range(steps):
-            _timed_step(shim, opt, half(state["batches"][(r * steps + s) % len(state["batches"])], rank, ranks), t, 10.0)
+            _timed_step(shim, opt, data[(r * steps + s) % len(data)], t, 10.0)
         conn.send(t.total)
     D.shutdown()
 
@@ -113,9 +120,10 @@ def main(out_path: str, rounds: int = 6, steps: int = 3, model: str = "second_li
         if v == "filed":
             as_filed(m)
         opt, _ = build_optimizer(m, lr=0.003, weight_decay=0.01, total_steps=10_000)
+        data = prepared(m, batches) if opts.prepare_in_loader else batches
         for i in range(2):
-            _timed_step(m, opt, batches[i], VariantTimes(), 10.0)
-        local[v] = (m, opt)
+            _timed_step(m, opt, data[i], VariantTimes(), 10.0)
+        local[v] = (m, opt, data)
     with tempfile.TemporaryDirectory() as tmp:
         blob = str(Path(tmp) / "state.pt")
         torch.save({"model": base, "batches": batches}, blob)
@@ -134,10 +142,10 @@ def main(out_path: str, rounds: int = 6, steps: int = 3, model: str = "second_li
         for r in range(rounds):
             for v in (names if r % 2 == 0 else names[::-1]):
                 if v in LOCAL:
-                    m, opt = local[v]
+                    m, opt, data = local[v]
                     t = VariantTimes()
                     for s in range(steps):
-                        _timed_step(m, opt, batches[(r * steps + s) % len(batches)], t, 10.0)
+                        _timed_step(m, opt, data[(r * steps + s) % len(data)], t, 10.0)
                     times = t.total
                 else:
                     for c in pipes:
