@@ -142,3 +142,19 @@ def test_prepare_in_loader_leaves_the_config_key_alone():
 def test_batch_without_prepared_voxels_gives_the_three_loss_inputs():
     b = Batch(["0"], [torch.zeros(1, 4)], [torch.zeros(0, 7)], [torch.zeros(0, dtype=torch.long)])
     assert len(engine.loss_inputs(torch.nn.Linear(1, 1), b)) == 3
+
+
+def test_the_step_benchmark_steps_a_prepare_variant_on_prepared_batches_and_reports_the_preparation():
+    """bench.profile mode=train with ``{prepare_in_loader: true}``: the variant's step starts
+    from prepared inputs (so the option is not a silent no-op there) and the preparation, now
+    data loading, is reported beside the step."""
+    points, boxes, labels = _clouds(6)
+    batch = Batch(["0", "1"], points, boxes, labels)
+    det = build_second_lite(cpu=True)
+    seen = []
+    det.encoder.register_forward_pre_hook(lambda m, args: seen.append(args[0].rulebook is not None))
+    res = T.benchmark(det, [batch], {"base": T.SpeedOptions(), "prep": T.SpeedOptions(prepare_in_loader=True)},
+                      rounds=1, steps=1, batch_size=2, warmup=0)
+    assert "prepare_s_median" in res["variants"]["prep"] and "prepare_s_median" not in res["variants"]["base"]
+    assert res["variants"]["prep"]["prepare_s_median"] > 0
+    assert sorted(seen) == [False, True]      # deep copies share the hook: one step of each variant

@@ -250,6 +250,23 @@ def time_data(dataset: Any, batch_size: int, n_batches: int, seed: int) -> dict[
     return {"batches": batches, "seconds": times}
 
 
+def prepared_batches(model: nn.Module, batches: Sequence[Any]) -> tuple[list[Any], list[float]]:
+    """``batches`` with the voxels (and a sparse encoder's rulebook) that a
+    ``prepare_in_loader`` worker adds (``model.preparer()``, one thread as in a worker), and the
+    seconds each took: work moved out of the step into data loading."""
+    prepare, out, secs = model.preparer(), [], []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for b in batches:
+            t0 = time.perf_counter()
+            out.append(replace(b, voxels=prepare(b.points)))
+            secs.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    return out, secs
+
+
 def _summary(t: VariantTimes, batch_size: int) -> dict[str, Any]:
     med = statistics.median(t.total)
     return {"step_s_median": med, "samples_per_s": batch_size / med,
@@ -268,26 +285,32 @@ def benchmark(model: nn.Module, batches: Sequence[Any], variants: Mapping[str, S
     ``steps`` steps of every variant, cycling through ``batches``; the variants' order alternates
     from round to round. The ratio of a round is baseline median / variant median in that round;
     the reported ratio is the median over rounds (with min and max).
+
+    A variant with ``prepare_in_loader`` steps on batches prepared beforehand
+    (:func:`prepared_batches`); what that preparation took per batch, data loading's share
+    now, is reported apart (``prepare_s_median``), not in the step.
     """
     names = list(variants)
     if device != "cpu":
         batches = [b.to(device) for b in batches]
-    runs = {}
+    runs, prep_s = {}, {}
     for name in names:
         m = copy.deepcopy(model).to(device).train()
-        apply(m, variants[name], device)
+        data = batches
+        if apply(m, variants[name], device).prepare_in_loader:
+            data, prep_s[name] = prepared_batches(m, batches)
         opt, _ = build_optimizer(m, lr=lr, weight_decay=0.01, total_steps=10_000)
-        runs[name] = (m, opt, VariantTimes())
+        runs[name] = (m, opt, VariantTimes(), data)
         for i in range(warmup):  # oneDNN / cuDNN pick kernels on first use: keep that out of the timings
-            _timed_step(m, opt, batches[i % len(batches)], VariantTimes(), grad_clip, device)
+            _timed_step(m, opt, data[i % len(data)], VariantTimes(), grad_clip, device)
     k = 0
     for r in range(rounds):
         order = names if r % 2 == 0 else names[::-1]
         for name in order:
-            m, opt, t = runs[name]
+            m, opt, t, data = runs[name]
             n0 = len(t.total)
             for s in range(steps):
-                _timed_step(m, opt, batches[(k + s) % len(batches)], t, grad_clip, device)
+                _timed_step(m, opt, data[(k + s) % len(data)], t, grad_clip, device)
             t.per_round.append(statistics.median(t.total[n0:]))
         k += steps
     base = names[0]
@@ -299,6 +322,8 @@ def benchmark(model: nn.Module, batches: Sequence[Any], variants: Mapping[str, S
         out["variants"][name] = {"options": asdict(variants[name]), **_summary(t, batch_size),
                                  "speedup_vs_baseline": {"median": statistics.median(ratios), "min": min(ratios),
                                                          "max": max(ratios), "per_round": ratios}}
+        if name in prep_s:
+            out["variants"][name]["prepare_s_median"] = statistics.median(prep_s[name])
     return out
 
 

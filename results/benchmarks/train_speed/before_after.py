@@ -33,7 +33,6 @@ training phase. Writes OUT.json (per-round medians, within-round ratios to ``fil
 from __future__ import annotations
 
 import copy
-import dataclasses
 import functools
 import json
 import statistics
@@ -50,7 +49,7 @@ from bench.loop import engine, metrics, seeding
 from bench.loop.engine import build_optimizer
 from bench.loop.memory import PeakMemory
 from bench.loop.timing import device_name
-from bench.loop.train_speed import SpeedOptions, VariantTimes, _timed_step, apply, time_data
+from bench.loop.train_speed import SpeedOptions, VariantTimes, _timed_step, apply, prepared_batches, time_data
 from models.build import build_detector
 from models.heads.anchor_targets import nearest_bev_iou
 
@@ -83,8 +82,7 @@ VARIANTS = {  # name: (select the old paths, speed options, seconds between chil
 
 def prepared(model: torch.nn.Module, batches: list) -> list:
     """The batches with the voxels (and rulebook) a ``prepare_in_loader`` worker would add."""
-    prepare = model.preparer()
-    return [dataclasses.replace(b, voxels=prepare(b.points)) for b in batches]
+    return prepared_batches(model, batches)[0]
 
 
 def model_and_batches(name: str) -> tuple[torch.nn.Module, list]:
