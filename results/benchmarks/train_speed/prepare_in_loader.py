@@ -1,13 +1,13 @@
 """Training samples/s end to end, with the loop's loader worker, with and without the inputs
 prepared in it (``train.speed.prepare_in_loader``), interleaved in one run.
 
-    python results/benchmarks/train_speed/prepare_in_loader.py OUT.json [rounds] [steps] [models]   # repo root
+    python results/benchmarks/train_speed/prepare_in_loader.py OUT.json [rounds] [steps] [models] [threads]   # repo root
 
 ``before_after.py`` times the step on batches made beforehand, so data loading is not in its
 figures; here the work moved into the loader is. Each variant trains ``steps`` + 1 batches of 4
 a round through :func:`bench.loop.engine.train_one_epoch` (the loop's own epoch, with a
 ``train.num_workers=1`` loader over the default set's train split, GT sampling and augmentation;
-2 torch threads), the first batch of each round untimed (the worker's start). A step's time is
+``threads`` torch threads, default 2: with 1 on a 2-core machine the worker has a core to itself), the first batch of each round untimed (the worker's start). A step's time is
 the loop's: from the end of one step to the end of the next, waiting for the loader included.
 All variants of a round see the same batches (the same epoch of the same seed); the order
 alternates by round. Variants (``before_after.py``'s, same initial weights):
@@ -98,12 +98,12 @@ def bench_model(name: str, rounds: int, steps: int) -> dict:
     return out
 
 
-def main(out_path: str, rounds: int = 6, steps: int = 5, models: str = "second_lite_cpu") -> None:
-    torch.set_num_threads(2)
+def main(out_path: str, rounds: int = 6, steps: int = 5, models: str = "second_lite_cpu", threads: int = 2) -> None:
+    torch.set_num_threads(threads)
     t0 = time.time()
     res = {m: bench_model(m, rounds, steps) for m in models.split(",")}
     record = {"command": "python results/benchmarks/train_speed/prepare_in_loader.py " + " ".join(sys.argv[1:]),
-              "cpu": device_name("cpu"), "threads": 2, "num_workers": 1, "batch_size": 4, "rounds": rounds,
+              "cpu": device_name("cpu"), "threads": threads, "num_workers": 1, "batch_size": 4, "rounds": rounds,
               "steps_per_round": steps, "git": metrics.git_info(), "created_at": metrics.utc_now(),
               "wall_s": round(time.time() - t0), "models": res}
     atomic_write_json(Path(out_path), record)
@@ -113,4 +113,4 @@ def main(out_path: str, rounds: int = 6, steps: int = 5, models: str = "second_l
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], *(int(a) for a in sys.argv[2:4]), *sys.argv[4:5])
+    main(sys.argv[1], *(int(a) for a in sys.argv[2:4]), *sys.argv[4:5], *(int(a) for a in sys.argv[5:6]))
