@@ -225,3 +225,16 @@ python -m bench.train model=pillarbin_cpu seed=1 train=cpu $L40 resume=true &
 python -m bench.train model=pointpillars_cpu seed=0 train=cpu $L40 resume=true &
 wait
 python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60,120]"
+# 2026-12-25 05:59-07:11 UTC (at 7a689bd, the family-26 EPYC): PointPillars seeds 1 and 2 with the
+# 40-epoch cap, side by side (beside them for parts of the hour: this session's tests and scratch
+# timings).
+python -m bench.train model=pointpillars_cpu seed=1 train=cpu $L40 resume=true &
+python -m bench.train model=pointpillars_cpu seed=2 train=cpu $L40 resume=true &
+wait
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60,120]"
+# 2026-12-25 from 07:26 UTC (at 61929d1): Pillar-Bin seed 2 and SeSame-pillar (ground-truth
+# semantics) seed 0 with the 40-epoch cap, side by side.
+python -m bench.train model=pillarbin_cpu seed=2 train=cpu $L40 resume=true &
+python -m bench.train model=sesame_pillar_cpu dataset=synth_painted_gt seed=0 train=cpu $L40 resume=true &
+wait
+python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60,120]"
