@@ -58,8 +58,7 @@ class TrainSpeedStages:
         rulebook), as a callable a loader worker can run ahead of the step; pass its
         :class:`Voxels` to ``loss(..., voxels=...)``. ``training``: the voxelizer's mode (its
         voxel cap differs), a copy's, so the detector's own mode does not matter."""
-        voxelizer = self.voxelizer
-        return InputPreparer(copy.deepcopy(voxelizer).train(training), self.encoder)
+        return InputPreparer(copy.deepcopy(self.voxelizer).train(training), self.encoder)
 
 
 class InputPreparer:

@@ -28,7 +28,7 @@ class Voxels(NamedTuple):
     batch_size: frames in the batch.
     grid_shape: (nz, ny, nx) cells of the voxel grid.
     rulebook:   the sparse encoder's rulebook for these ``coords``, computed ahead
-                (:meth:`models.detector.Detector.prepare`, e.g. in a loader worker), or None
+                (:meth:`models.detector.TrainSpeedStages.preparer`, e.g. in a loader worker), or None
                 (the encoder builds its own; always None for pillars).
     """
 
