@@ -12,7 +12,8 @@ from bench.loop import engine
 from bench.loop import train_speed as T
 from bench.loop.config import config_group_key
 from models.build import build_detector, compose_model
-from models.encoders.sparse_rulebook import plan_rulebook, replaying
+from models.encoders import sparse_rulebook
+from models.encoders.sparse_rulebook import PlannedCall, plan_rulebook, replaying
 from models.second_lite import build as build_second_lite
 
 
@@ -158,3 +159,43 @@ def test_the_step_benchmark_steps_a_prepare_variant_on_prepared_batches_and_repo
     assert "prepare_s_median" in res["variants"]["prep"] and "prepare_s_median" not in res["variants"]["base"]
     assert res["variants"]["prep"]["prepare_s_median"] > 0
     assert sorted(seen) == [False, True]      # deep copies share the hook: one step of each variant
+
+
+def _spconv_tables(det, voxels):
+    """spconv's own (2, K, V_in) pair tables for the planned calls, computed afresh."""
+    from spconv.core import ConvAlgo
+
+    out = []
+    for c in det.encoder.plan(voxels).calls:
+        g = c.geometry
+        out.append(sparse_rulebook._original_get_indice_pairs(
+            c.indices, voxels.batch_size, list(c.spatial_shape), ConvAlgo.Native, list(g.kernel_size),
+            list(g.stride), list(g.padding), list(g.dilation), list(g.output_padding), g.subm, False))
+    return out
+
+
+def test_compact_pairs_rebuild_spconvs_tables_exactly_and_cross_a_worker_smaller():
+    det = build_second_lite(cpu=True).train()
+    voxels = det.voxelizer(_clouds(7)[0])
+    book = det.encoder.plan(voxels)
+    tables = _spconv_tables(det, voxels)
+    for call, (out_ids, pairs, num) in zip(book.calls, tables):
+        assert torch.equal(call.pairs(), pairs) and torch.equal(call.out_indices, out_ids)
+        assert torch.equal(call.pair_num, num)
+        assert call.valid_pairs.shape == (2, int(num.sum()))
+    # The submanifold tables (half of them mirrored, the centre the identity) and the strided
+    # ones alike: what crosses the worker is a fraction of spconv's tables.
+    assert sum(c.valid_pairs.numel() for c in book.calls) < 0.5 * sum(t[1].numel() for t in tables)
+
+
+def test_a_pair_layout_it_cannot_rebuild_is_refused_by_name(monkeypatch):
+    det = build_second_lite(cpu=True).train()
+    voxels = det.voxelizer(_clouds(8)[0])
+    out_ids, pairs, num = _spconv_tables(det, voxels)[1]          # a strided (non-submanifold) call
+    call = det.encoder.plan(voxels).calls[1]
+    odd = pairs.clone()
+    odd[0, -1, -1] = 0                                             # something where spconv pads with -1
+    monkeypatch.setattr(sparse_rulebook, "_layouts_checked", set())
+    with pytest.raises(RuntimeError, match="not laid out as .* train without train.speed.prepare_in_loader"):
+        PlannedCall.compact(call.geometry, call.spatial_shape, call.indices, out_ids, odd, num)
+    assert PlannedCall.compact(call.geometry, call.spatial_shape, call.indices, out_ids, pairs, num) is not None

@@ -56,14 +56,58 @@ class LayerGeometry:
 @dataclass
 class PlannedCall:
     """One ``get_indice_pairs`` call: its geometry, its input sites (V_in, 4) int32 and its
-    result (output sites (V_out, 4), pairs (2, K, V_in) and pair counts (K,))."""
+    result, output sites (V_out, 4) and pair counts (K,), with the pairs kept compact.
+
+    spconv returns the pairs as a (2, K, V_in) table whose row k holds offset k's pairs in its
+    first ``pair_num[k]`` columns and -1 after them (a submanifold layer fills its second half
+    and centre from the first, below). Most of it is padding, which a loader worker would copy
+    through shared memory with every batch; ``valid_pairs`` (2, P) keeps the valid columns
+    only, offset after offset, and :meth:`pairs` rebuilds spconv's table when the layer asks.
+    """
 
     geometry: LayerGeometry
     spatial_shape: tuple[int, ...]
     indices: Tensor
     out_indices: Tensor
-    pairs: Tensor
+    valid_pairs: Tensor
     pair_num: Tensor
+
+    @classmethod
+    def compact(cls, geometry: LayerGeometry, spatial_shape: tuple[int, ...], indices: Tensor, out_indices: Tensor,
+                pairs: Tensor, pair_num: Tensor) -> "PlannedCall":
+        """The call with spconv's pair table ``pairs`` (2, K, V_in) kept compact. The first
+        table of each (kind, kernel) in a process is rebuilt and compared with spconv's: a
+        spconv whose layout differs is refused by name, never replayed wrong."""
+        valid = torch.cat([pairs[:, k, :n] for k, n in enumerate(pair_num.tolist())], dim=1)
+        call = cls(geometry, spatial_shape, indices, out_indices, valid, pair_num)
+        kind = (geometry.subm, pairs.shape[1])
+        if kind not in _layouts_checked:
+            if not torch.equal(call.pairs(), pairs):
+                raise RuntimeError(f"plan_rulebook: this spconv's index pairs for a {'submanifold' if geometry.subm else 'sparse'} "
+                                   f"convolution of {pairs.shape[1]} offsets are not laid out as "
+                                   f"models/encoders/sparse_rulebook.py rebuilds them; train without "
+                                   f"train.speed.prepare_in_loader")
+            _layouts_checked.add(kind)
+        return call
+
+    def pairs(self) -> Tensor:
+        """spconv's (2, K, V_in) int32 pair table. A submanifold layer's pairs are symmetric:
+        spconv counts only the first K // 2 offsets, puts each one's pairs, rows swapped, at the
+        mirrored offset K - 1 - k, and the identity at the centre. (One slice copy an offset.)"""
+        n_off, n_in = len(self.pair_num), len(self.indices)
+        table = torch.full((2, n_off, n_in), -1, dtype=self.valid_pairs.dtype)
+        start = 0
+        for k, n in enumerate(self.pair_num.tolist()):
+            table[:, k, :n] = self.valid_pairs[:, start:start + n]
+            if self.geometry.subm:
+                table[:, n_off - 1 - k, :n] = self.valid_pairs[[1, 0], start:start + n]
+            start += n
+        if self.geometry.subm:
+            table[:, n_off // 2] = torch.arange(n_in, dtype=table.dtype)
+        return table
+
+
+_layouts_checked: set[tuple[bool, int]] = set()
 
 
 @dataclass
@@ -99,7 +143,7 @@ def plan_rulebook(layers: Iterable[Any], coords: Tensor, batch_size: int, spatia
         out_ids, pairs, num = _original_get_indice_pairs(
             indices, book.batch_size, shape, ConvAlgo.Native, list(g.kernel_size), list(g.stride), list(g.padding),
             list(g.dilation), list(g.output_padding), g.subm, False)
-        book.calls.append(PlannedCall(g, tuple(shape), indices, out_ids, pairs, num))
+        book.calls.append(PlannedCall.compact(g, tuple(shape), indices, out_ids, pairs, num))
         if g.indice_key is not None:
             built.add(g.indice_key)
         if not g.subm:
@@ -133,7 +177,7 @@ class _Replay:
             raise RuntimeError(f"rulebook replay: call {k + 1} ({g.indice_key}) runs on other input sites "
                                f"({tuple(indices.shape)}) than the plan's ({tuple(c.indices.shape)})")
         self.next += 1
-        return c.out_indices, c.pairs, c.pair_num
+        return c.out_indices, c.pairs(), c.pair_num
 
 
 def _same_sites(a: Tensor, b: Tensor) -> bool:
