@@ -1,0 +1,10 @@
+- model=pillarbin_cpu
+- seed=2
+- train=cpu
+- eval.every=2
+- train.until_plateau=true
+- train.max_epochs=40
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz
+- resume=true

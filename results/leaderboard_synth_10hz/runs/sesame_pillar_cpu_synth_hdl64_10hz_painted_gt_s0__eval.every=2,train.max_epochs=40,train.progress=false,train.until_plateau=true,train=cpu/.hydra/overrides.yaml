@@ -1,0 +1,11 @@
+- model=sesame_pillar_cpu
+- dataset=synth_painted_gt
+- seed=0
+- train=cpu
+- eval.every=2
+- train.until_plateau=true
+- train.max_epochs=40
+- threads=1
+- train.progress=false
+- results_dir=results/leaderboard_synth_10hz
+- resume=true
