@@ -28,8 +28,10 @@ def _scalars(log_dir: Path) -> dict[str, list[tuple[int, float]]]:
 
 
 class _Batch:
+    """What the loop reads of a :class:`bench.data.Batch` (no voxels prepared in a loader)."""
+
     def __init__(self, x: torch.Tensor, y: torch.Tensor) -> None:
-        self.points, self.boxes, self.labels = x, y, None
+        self.points, self.boxes, self.labels, self.voxels = x, y, None, None
 
     def to(self, device: str) -> _Batch:
         return self

@@ -192,7 +192,8 @@ def test_main_job_defaults_are_the_benchmark_recipe_plus_one_epoch_and_the_speed
     changed = {k for k in q if q[k] != c[k]}
     assert changed == {"name", "epochs", "speed"}
     assert (q["epochs"], c["epochs"]) == (6, 5)
-    assert dict(q["speed"]) == {"bf16_stages": "auto", "channels_last": True, "batch_targets": False}
+    assert dict(q["speed"]) == {"bf16_stages": "auto", "channels_last": True, "batch_targets": False,
+                                "prepare_in_loader": False}
     assert list(c["speed"]["bf16_stages"]) == [] and c["speed"]["channels_last"] is False
 
 
