@@ -182,7 +182,8 @@ def test_compact_pairs_rebuild_spconvs_tables_exactly_and_cross_a_worker_smaller
     for call, (out_ids, pairs, num) in zip(book.calls, tables):
         assert torch.equal(call.pairs(), pairs) and torch.equal(call.out_indices, out_ids)
         assert torch.equal(call.pair_num, num)
-        assert call.valid_pairs.shape == (2, int(num.sum()))
+        stored = num[: len(num) // 2] if call.geometry.subm else num     # the mirrored half is derived
+        assert call.valid_pairs.shape == (2, int(stored.sum()))
     # The submanifold tables (half of them mirrored, the centre the identity) and the strided
     # ones alike: what crosses the worker is a fraction of spconv's tables.
     assert sum(c.valid_pairs.numel() for c in book.calls) < 0.5 * sum(t[1].numel() for t in tables)

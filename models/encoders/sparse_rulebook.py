@@ -62,7 +62,9 @@ class PlannedCall:
     first ``pair_num[k]`` columns and -1 after them (a submanifold layer fills its second half
     and centre from the first, below). Most of it is padding, which a loader worker would copy
     through shared memory with every batch; ``valid_pairs`` (2, P) keeps the valid columns
-    only, offset after offset, and :meth:`pairs` rebuilds spconv's table when the layer asks.
+    only, offset after offset (for a submanifold layer only those of its first K // 2 offsets,
+    the rest being derived from them), and :meth:`pairs` rebuilds spconv's table when the layer
+    asks.
     """
 
     geometry: LayerGeometry
@@ -78,7 +80,8 @@ class PlannedCall:
         """The call with spconv's pair table ``pairs`` (2, K, V_in) kept compact. The first
         table of each (kind, kernel) in a process is rebuilt and compared with spconv's: a
         spconv whose layout differs is refused by name, never replayed wrong."""
-        valid = torch.cat([pairs[:, k, :n] for k, n in enumerate(pair_num.tolist())], dim=1)
+        counts = pair_num.tolist()[:_stored_offsets(geometry.subm, pairs.shape[1])]
+        valid = torch.cat([pairs[:, k, :n] for k, n in enumerate(counts)], dim=1)
         call = cls(geometry, spatial_shape, indices, out_indices, valid, pair_num)
         kind = (geometry.subm, pairs.shape[1])
         if kind not in _layouts_checked:
@@ -97,7 +100,7 @@ class PlannedCall:
         n_off, n_in = len(self.pair_num), len(self.indices)
         table = torch.full((2, n_off, n_in), -1, dtype=self.valid_pairs.dtype)
         start = 0
-        for k, n in enumerate(self.pair_num.tolist()):
+        for k, n in enumerate(self.pair_num.tolist()[:_stored_offsets(self.geometry.subm, n_off)]):
             table[:, k, :n] = self.valid_pairs[:, start:start + n]
             if self.geometry.subm:
                 table[:, n_off - 1 - k, :n] = self.valid_pairs[[1, 0], start:start + n]
@@ -105,6 +108,12 @@ class PlannedCall:
         if self.geometry.subm:
             table[:, n_off // 2] = torch.arange(n_in, dtype=table.dtype)
         return table
+
+
+def _stored_offsets(subm: bool, n_offsets: int) -> int:
+    """How many leading offsets' pairs :class:`PlannedCall` keeps: a submanifold layer's other
+    offsets mirror these (and its centre is the identity)."""
+    return n_offsets // 2 if subm else n_offsets
 
 
 _layouts_checked: set[tuple[bool, int]] = set()
