@@ -235,7 +235,7 @@ python -m bench.leaderboard results_dir=$R "budgets_cpu_min=[5,10,15,30,60,120]"
 # 2026-12-25 from 07:39 UTC (at 706e99f, the family-26 EPYC; a first start at 07:26 was lost with
 # its machine after 3 epochs, checkpoints and all, and started afresh): Pillar-Bin seed 2 and
 # SeSame-pillar (ground-truth semantics) seeds 0 and 1 with the 40-epoch cap, three side by side
-# on the two cores (seed 1 from 07:46). That machine was shut down again before 08:57 (the runs
+# on the two cores (seed 1 from 07:42). That machine was shut down again before 08:57 (the runs
 # at epochs 24-26, checkpoints lost with it); from 09:04 (at 1c70f30) Pillar-Bin seed 2 and
 # SeSame-pillar seed 0 were started afresh, two side by side; SeSame-pillar seed 1 was not.
 python -m bench.train model=pillarbin_cpu seed=2 train=cpu $L40 resume=true &
